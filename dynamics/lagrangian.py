@@ -1,0 +1,285 @@
+"""Equations of motion from a Lagrangian, by automatic differentiation.
+
+For $L(q, \\dot q) = K(q, \\dot q) - P(q)$ the Euler-Lagrange equations
+$\\tau = \\frac{d}{dt} \\frac{\\partial L}{\\partial \\dot q} - \\frac{\\partial L}{\\partial q}$
+give the lecture's $\\tau = M(q) \\ddot q + C(q, \\dot q) \\dot q + G(q)$ with
+
+- $M = \\partial^2 L / \\partial \\dot q^2$,
+- $G = \\partial P / \\partial q$,
+- $h = C \\dot q + G = (\\partial_q \\partial_{\\dot q} L)\\, \\dot q - \\partial L / \\partial q$:
+  one Jacobian-vector product of $\\partial L / \\partial \\dot q$, no C needed,
+- $C_{ij} = \\sum_k \\Gamma_{ijk} \\dot q_k$ with the Christoffel symbols
+  $\\Gamma_{ijk} = \\tfrac12 (\\partial_k M_{ij} + \\partial_j M_{ik} - \\partial_i M_{jk})$, so that
+  $\\dot M - 2C$ is skew-symmetric.
+
+Every function works for a `Chain` and a `LagrangianSystem`, takes one state (batch with
+`jax.vmap`) and is differentiable in the state and in the system's parameters.
+"""
+
+import dataclasses
+import functools
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from lagrax.dynamics import _checks, chain
+
+__all__ = [
+    "LagrangianSystem",
+    "lagrangian",
+    "kinetic_energy",
+    "potential_energy",
+    "mass_matrix",
+    "coriolis_matrix",
+    "gravity",
+    "bias",
+    "forward_dynamics",
+    "inverse_dynamics",
+    "cholesky_solve",
+]
+
+
+@functools.partial(
+    jax.tree_util.register_dataclass, data_fields=["params"], meta_fields=["lagrangian", "n_dof"]
+)
+@dataclasses.dataclass(frozen=True)
+class LagrangianSystem:
+    """A mechanical system given by its Lagrangian alone.
+
+    `lagrangian(q, qd)` (or `lagrangian(q, qd, params)` when `params` is given) returns the
+    scalar $L = K - P$. The kinetic energy is taken to vanish at rest, so
+    $P(q) = -L(q, 0)$ and $K = L(q, \\dot q) - L(q, 0)$.
+
+    Attributes:
+        lagrangian: the function L (static: compared by identity, so keep one function object
+            rather than a fresh lambda per call to avoid recompiles).
+        n_dof: number of degrees of freedom n (static).
+        params: optional pytree of traced parameters passed as L's third argument, so that
+            `jax.grad` reaches them (a learned Lagrangian's weights, physical constants).
+
+    Example:
+        >>> def L(q, qd):  # a pendulum of mass 2 kg and length 0.5 m
+        ...     return 0.5 * 2.0 * 0.5**2 * qd[0] ** 2 + 2.0 * 9.81 * 0.5 * jnp.cos(q[0])
+        >>> pendulum = LagrangianSystem(L, 1)
+        >>> mass_matrix(pendulum, jnp.zeros(1))
+        Array([[0.5]], dtype=float32)
+    """
+
+    lagrangian: Callable[..., jax.Array]
+    n_dof: int
+    params: Any = None
+
+    def __call__(self, q, qd):
+        if self.params is None:
+            return self.lagrangian(q, qd)
+        return self.lagrangian(q, qd, self.params)
+
+
+def _check_system(system):
+    if isinstance(system, chain.Chain):
+        return
+    if isinstance(system, LagrangianSystem):
+        if not callable(system.lagrangian):
+            raise ValueError(f"LagrangianSystem.lagrangian must be callable, got {system.lagrangian!r}")
+        if not isinstance(system.n_dof, int) or system.n_dof < 1:
+            raise ValueError(f"LagrangianSystem.n_dof must be a positive int, got {system.n_dof!r}")
+        return
+    raise ValueError(
+        f"expected a lagrax.dynamics.Chain or LagrangianSystem, got {type(system).__name__}"
+    )
+
+
+def _state(system, q, qd=None):
+    _check_system(system)
+    q = _checks.vector(system, q, "q")
+    return q if qd is None else (q, _checks.vector(system, qd, "qd"))
+
+
+def _lagrangian(system, q, qd):
+    if isinstance(system, chain.Chain):
+        return chain.kinetic_energy(system, q, qd) - chain.potential_energy(system, q)
+    L = system(q, qd)
+    if jnp.shape(L) != ():
+        raise ValueError(f"the Lagrangian must return a scalar, got shape {jnp.shape(L)}")
+    return L
+
+
+def lagrangian(system, q, qd) -> jax.Array:
+    """$L(q, \\dot q) = K - P$, a scalar. q, qd: (n,)."""
+    q, qd = _state(system, q, qd)
+    return _lagrangian(system, q, qd)
+
+
+def kinetic_energy(system, q, qd) -> jax.Array:
+    """Kinetic energy $K(q, \\dot q) = \\tfrac12 \\dot q^T M(q) \\dot q$, a scalar (J)."""
+    q, qd = _state(system, q, qd)
+    if isinstance(system, chain.Chain):
+        return chain.kinetic_energy(system, q, qd)
+    return _lagrangian(system, q, qd) - _lagrangian(system, q, jnp.zeros_like(qd))
+
+
+def _potential(system, q):
+    if isinstance(system, chain.Chain):
+        return chain.potential_energy(system, q)
+    return -_lagrangian(system, q, jnp.zeros_like(q))
+
+
+def potential_energy(system, q) -> jax.Array:
+    """Potential energy $P(q)$, a scalar (J); for a chain $-\\sum_i m_i g \\cdot p_{c,i}$."""
+    return _potential(system, _state(system, q))
+
+
+def _dL(system):
+    """$(\\partial L / \\partial q, \\partial L / \\partial \\dot q)$ as a function of (q, qd)."""
+    return jax.grad(functools.partial(_lagrangian, system), argnums=(0, 1))
+
+
+def _mass_matrix_at(system, q, qd):
+    # Forward mode over the qd-gradient: n cheap JVPs of one reverse pass. Exact, since the
+    # Hessian of K in qd is M (constant in qd for a mechanical system).
+    def dL_dqd(qd):
+        return _dL(system)(q, qd)[1]
+
+    return jax.jacfwd(dL_dqd)(qd)
+
+
+def mass_matrix(system, q) -> jax.Array:
+    """Mass matrix $M(q) = \\partial^2 L / \\partial \\dot q^2$, shape (n, n), symmetric positive
+    definite (kg m^2 for revolute joints).
+
+    Example:
+        >>> from lagrax.dynamics import planar_two_link
+        >>> mass_matrix(planar_two_link(), jnp.array([0.0, jnp.pi / 2])).round(6)
+        Array([[3., 1.],
+               [1., 1.]], dtype=float32)
+    """
+    q = _state(system, q)
+    return _mass_matrix_at(system, q, jnp.zeros_like(q))
+
+
+def gravity(system, q) -> jax.Array:
+    """Gravity vector $G(q) = \\partial P / \\partial q$, shape (n,) (N m or N).
+
+    Example:
+        >>> from lagrax.dynamics import planar_two_link
+        >>> gravity(planar_two_link(m1=1.0, m2=2.0), jnp.zeros(2))  # [(m1 + m2) g l1 + m2 g l2, m2 g l2]
+        Array([49.05, 19.62], dtype=float32)
+    """
+    q = _state(system, q)
+    return jax.grad(functools.partial(_potential, system))(q)
+
+
+def _bias(system, q, qd):
+    def dL(q):
+        return _dL(system)(q, qd)
+
+    (dL_dq, _), (_, d_dt_dL_dqd) = jax.jvp(dL, (q,), (qd,))
+    return d_dt_dL_dqd - dL_dq
+
+
+def bias(system, q, qd) -> jax.Array:
+    """Bias force $h(q, \\dot q) = C(q, \\dot q) \\dot q + G(q)$, shape (n,), without forming C:
+    $h = (\\partial_q \\partial_{\\dot q} L)\\, \\dot q - \\partial_q L$ is one JVP.
+
+    Example:
+        >>> from lagrax.dynamics import planar_two_link
+        >>> bias(planar_two_link(g=0.0), jnp.array([0.0, jnp.pi / 2]), jnp.array([1.0, 0.0]))
+        Array([0., 1.], dtype=float32)
+    """
+    q, qd = _state(system, q, qd)
+    return _bias(system, q, qd)
+
+
+def coriolis_matrix(system, q, qd) -> jax.Array:
+    """Coriolis matrix by the Christoffel symbols of M, shape (n, n).
+
+    $C_{ij} = \\sum_k \\tfrac12 (\\partial_k M_{ij} + \\partial_j M_{ik} - \\partial_i M_{jk})\\,
+    \\dot q_k$; with this choice $\\dot M - 2C$ is skew-symmetric and $C \\dot q = h - G$.
+
+    Example:
+        >>> from lagrax.dynamics import planar_two_link
+        >>> C = coriolis_matrix(planar_two_link(), jnp.array([0.0, jnp.pi / 2]), jnp.array([1.0, 0.0]))
+        >>> C.round(6)  # m2 l1 l2 s2 [[-qd2, -(qd1 + qd2)], [qd1, 0]]
+        Array([[-0., -1.],
+               [ 1.,  0.]], dtype=float32)
+    """
+    q, qd = _state(system, q, qd)
+    dM = jax.jacfwd(lambda q: _mass_matrix_at(system, q, jnp.zeros_like(q)))(q)  # [i, j, k] = d_k M_ij
+    return 0.5 * (
+        jnp.einsum("ijk,k->ij", dM, qd)
+        + jnp.einsum("ikj,k->ij", dM, qd)
+        - jnp.einsum("jki,k->ij", dM, qd)
+    )
+
+
+def cholesky_solve(M, b):
+    """Solve $M x = b$ for symmetric positive definite M (n, n) by a Cholesky factor.
+
+    For the small n of manipulators the factorisation is unrolled in Python (static n), which
+    XLA fuses into straight-line code; under `vmap` that is far faster than a batched LAPACK
+    call. Larger systems use `jax.scipy.linalg.cho_solve`.
+    """
+    n = M.shape[-1]
+    if n > 12:
+        return jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(M, lower=True), b)
+    Lf = [[None] * n for _ in range(n)]
+    for j in range(n):
+        d = M[j, j] - sum(Lf[j][k] ** 2 for k in range(j))
+        Lf[j][j] = jnp.sqrt(d)
+        for i in range(j + 1, n):
+            Lf[i][j] = (M[i, j] - sum(Lf[i][k] * Lf[j][k] for k in range(j))) / Lf[j][j]
+    y = [None] * n
+    for i in range(n):  # L y = b
+        y[i] = (b[i] - sum(Lf[i][k] * y[k] for k in range(i))) / Lf[i][i]
+    x = [None] * n
+    for i in reversed(range(n)):  # L^T x = y
+        x[i] = (y[i] - sum(Lf[k][i] * x[k] for k in range(i + 1, n))) / Lf[i][i]
+    return jnp.stack(x)
+
+
+def _mass_matrix_and_bias(system, q, qd):
+    """M(q) and h(q, qd) from one linearisation of the Lagrangian's gradient: h is the JVP in
+    direction (qd, 0), the columns of M are the JVPs in directions (0, e_j)."""
+    (dL_dq, _), lin = jax.linearize(_dL(system), q, qd)
+    n = q.shape[0]
+    zeros = jnp.zeros_like(q)
+    eye = jnp.eye(n, dtype=qd.dtype)
+    tangents_q = jnp.concatenate([qd[None], jnp.zeros((n, n), q.dtype)])
+    tangents_qd = jnp.concatenate([zeros[None].astype(qd.dtype), eye])
+    _, d_dL_dqd = jax.vmap(lin)(tangents_q, tangents_qd)
+    return d_dL_dqd[1:], d_dL_dqd[0] - dL_dq
+
+
+def forward_dynamics(system, q, qd, tau) -> jax.Array:
+    """Forward dynamics $\\ddot q = M^{-1} (\\tau - h)$ by a Cholesky solve, shape (n,).
+
+    Args:
+        system: a `Chain` or `LagrangianSystem`.
+        q, qd, tau: (n,) positions, velocities and generalised forces.
+
+    Example:
+        >>> from lagrax.dynamics import planar_two_link
+        >>> forward_dynamics(planar_two_link(), jnp.zeros(2), jnp.zeros(2), jnp.array([29.43, 9.81]))
+        Array([0., 0.], dtype=float32)
+    """
+    q, qd = _state(system, q, qd)
+    tau = _checks.vector(system, tau, "tau")
+    M, h = _mass_matrix_and_bias(system, q, qd)
+    return cholesky_solve(M, tau - h)
+
+
+def inverse_dynamics(system, q, qd, qdd) -> jax.Array:
+    """Inverse dynamics $\\tau = M \\ddot q + h$, shape (n,), as one JVP:
+    $\\tau = \\frac{d}{dt} \\partial_{\\dot q} L - \\partial_q L$ along $(\\dot q, \\ddot q)$.
+
+    Example:
+        >>> from lagrax.dynamics import planar_two_link
+        >>> inverse_dynamics(planar_two_link(), jnp.zeros(2), jnp.zeros(2), jnp.array([1.0, 0.0]))
+        Array([34.43, 11.81], dtype=float32)
+    """
+    q, qd = _state(system, q, qd)
+    qdd = _checks.vector(system, qdd, "qdd")
+    (dL_dq, _), (_, d_dt_dL_dqd) = jax.jvp(_dL(system), (q, qd), (qd, qdd))
+    return d_dt_dL_dqd - dL_dq

@@ -1,0 +1,43 @@
+"""The `lagrax` command line: `lagrax simulate`, `lagrax autotune`.
+
+Each subcommand lives in its own module (`lagrax/simulate.py`, ...) exposing
+`add_arguments(parser)` and `run(args) -> int`; this file only dispatches. Bad options exit
+with status 2 and a one-line message, never a traceback.
+"""
+
+import argparse
+import importlib
+import sys
+
+from lagrax import __version__
+
+_COMMANDS = {
+    "simulate": "Simulate a batch of controlled arms and write trajectories, metrics and a plot.",
+    "autotune": "Tune PID gains by gradient descent and compare with classic rules and MJX.",
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="lagrax", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"lagrax {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    modules = {}
+    for name, help_text in _COMMANDS.items():
+        try:
+            module = importlib.import_module(f"lagrax.{name}")
+        except ModuleNotFoundError as e:
+            if e.name != f"lagrax.{name}":
+                raise
+            continue  # subcommand not built yet
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        module.add_arguments(p)
+        modules[name] = module
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 2
+    return modules[args.command].run(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
