@@ -1,0 +1,563 @@
+"""Closed-loop rollouts: `lax.scan` over control cycles, single or batched and sharded.
+
+One cycle k (time $t_k = k\\,dt$) of `rollout`:
+
+1. the reference gives $(q_{ref}, \\dot q_{ref}, \\ddot q_{ref})(t_k)$;
+2. the controller gives $\\tau_k$ from the state $(q_k, \\dot q_k)$ and its own running state;
+3. the integrator advances $(q_k, \\dot q_k) \\to (q_{k+1}, \\dot q_{k+1})$ under the held
+   $\\tau_k$ (`substeps` physics steps of $dt / s$).
+
+Divergence: a state that is not finite or leaves $|q_i|, |\\dot q_i| \\le$ `bound` is not
+accepted. From then on the rollout is frozen at its last accepted state, records zero torque,
+and sets `diverged` (and `diverged_step`). The dynamics keep being evaluated, but at the
+(finite) initial state, so neither values nor gradients of a frozen rollout carry NaN into a
+batch's statistics (the "double where"). Only the step on which divergence is detected can see
+non-finite intermediate values; detecting by `bound` (long before overflow) keeps even those
+finite in practice.
+
+Differentiation: everything is differentiable with respect to the system's parameters, the
+controller's leaves (gains, limits, filter constants, the feedforward model), the reference's
+leaves and the initial state. Reverse mode through `lax.scan` stores every step's residuals:
+`checkpoint=c` splits the horizon into chunks of c steps rematerialised in the backward pass
+(`jax.checkpoint`), so memory falls from O(T) step residuals to O(T/c) carries plus O(c)
+residuals; $c \\approx \\sqrt{T}$ is the usual choice (see benchmarks/RESULTS-rollout.md for the
+measured memory of a 10,000-step gradient). Forward mode (`jax.jvp`, `jax.jacfwd`) needs no
+checkpointing and is cheaper for a handful of gains.
+
+Costs are separate pure functions of a `Trajectory`; compose them, e.g.
+`jax.grad(lambda g: cost(rollout(arm, pid.replace(**g), ref, q0, steps=2000)))(pid.gains)`.
+"""
+
+import dataclasses
+import functools
+from collections.abc import Callable, Sequence
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from lagrax.control import integrators
+from lagrax.control.reference import as_reference
+
+__all__ = ["Trajectory", "rollout", "batch_rollout", "broadcast_batch", "BATCHABLE"]
+
+BATCHABLE = ("system", "controller", "reference", "q0", "qd0", "key")
+
+
+@functools.partial(
+    jax.tree_util.register_dataclass,
+    data_fields=["t", "q", "qd", "tau", "q_ref", "qd_ref", "diverged", "diverged_step"],
+    meta_fields=[],
+)
+@dataclasses.dataclass(frozen=True)
+class Trajectory:
+    """A closed-loop trajectory of T control cycles (batched: every field gains a leading B).
+
+    Attributes:
+        t: (T + 1,) times $k\\, dt$, s.
+        q, qd: (T + 1, n) positions and velocities, including the initial state; frozen at the
+            last accepted state after a divergence.
+        tau: (T, n) torque applied over each cycle (zero after a divergence).
+        q_ref, qd_ref: (T + 1, n) the reference at each time.
+        diverged: () bool, True if the state left finite values or the bound.
+        diverged_step: () int32, the index k of the first rejected state $q_k$ (so
+            `q[:diverged_step]` is the valid part), or -1 if the rollout never diverged.
+    """
+
+    t: jax.Array
+    q: jax.Array
+    qd: jax.Array
+    tau: jax.Array
+    q_ref: jax.Array
+    qd_ref: jax.Array
+    diverged: jax.Array
+    diverged_step: jax.Array
+
+    @property
+    def error(self) -> jax.Array:
+        """Tracking error $e = q_{ref} - q$, (T + 1, n)."""
+        return self.q_ref - self.q
+
+    @property
+    def valid(self) -> jax.Array:
+        """(T + 1,) mask of accepted samples (all True unless the rollout diverged)."""
+        k = jnp.arange(self.t.shape[-1])
+        ds = jnp.expand_dims(self.diverged_step, -1)
+        return (ds < 0) | (k < ds)
+
+
+class _Carry(NamedTuple):
+    q: jax.Array
+    qd: jax.Array
+    controller_state: Any
+    diverged: jax.Array
+    diverged_step: jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class _Config:
+    """The static part of a rollout (hashable: a jit cache key)."""
+
+    dt: float
+    steps: int
+    integrator: str
+    substeps: int
+    checkpoint: int | None
+    bound: float
+
+
+# ------------------------------------------------------------------------------------------
+# Checks (plain Python, run once per call before tracing)
+# ------------------------------------------------------------------------------------------
+
+
+def _config(controller, dt, steps, integrator, substeps, checkpoint, bound) -> _Config:
+    ctrl_dt = getattr(controller, "dt", None)
+    if dt is None:
+        if ctrl_dt is None:
+            raise ValueError("rollout needs dt (the control cycle, s): this controller has no dt")
+        dt = ctrl_dt
+    if isinstance(dt, bool) or not isinstance(dt, (int, float, np.floating)) or not dt > 0:
+        raise ValueError(f"dt must be a positive Python float (static, s), got {dt!r}")
+    dt = float(dt)
+    if ctrl_dt is not None and float(ctrl_dt) != dt:
+        raise ValueError(
+            f"the controller's cycle time dt={ctrl_dt} differs from the rollout's dt={dt}; "
+            "use the same cycle time (or leave the rollout's dt out)"
+        )
+    if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 1:
+        raise ValueError(f"steps must be a positive int, got {steps!r}")
+    if integrator not in integrators.INTEGRATORS:
+        raise ValueError(f"integrator must be one of {integrators.INTEGRATORS}, got {integrator!r}")
+    substeps = integrators._check_substeps(substeps)
+    if checkpoint is not None and (
+        isinstance(checkpoint, bool)
+        or not isinstance(checkpoint, (int, np.integer))
+        or checkpoint < 1
+    ):
+        raise ValueError(
+            f"checkpoint must be None or a positive int (steps per chunk), got {checkpoint!r}"
+        )
+    if not isinstance(bound, (int, float, np.floating)) or not bound > 0:
+        raise ValueError(
+            f"bound must be a positive float (largest accepted |q|, |qd|), got {bound!r}"
+        )
+    if not (callable(controller) and hasattr(controller, "init")):
+        raise ValueError(
+            "controller must have init(q0, qd0, key=...) and __call__(t, q, qd, ref, state) "
+            f"(e.g. lagrax.control.PID), got {type(controller).__name__}"
+        )
+    return _Config(
+        dt=dt,
+        steps=int(steps),
+        integrator=integrator,
+        substeps=substeps,
+        checkpoint=None if checkpoint is None else int(checkpoint),
+        bound=float(bound),
+    )
+
+
+def _floating_leaves(*trees):
+    out = []
+    for leaf in jax.tree_util.tree_leaves(trees):
+        if hasattr(leaf, "dtype") and jnp.issubdtype(leaf.dtype, jnp.floating):
+            out.append(leaf)
+    return out
+
+
+def _initial_state(system, controller, reference, q0, qd0):
+    """(q0, qd0) as (n,) arrays of the common floating dtype of all inputs (never downcast)."""
+    q0 = jnp.asarray(q0)
+    if q0.ndim != 1:
+        raise ValueError(
+            f"q0 must have shape (n,), got {q0.shape}; batch with batch_rollout or jax.vmap"
+        )
+    qd0 = (
+        jnp.zeros(q0.shape, q0.dtype if jnp.issubdtype(q0.dtype, jnp.floating) else float)
+        if qd0 is None
+        else jnp.asarray(qd0)
+    )
+    if qd0.shape != q0.shape:
+        raise ValueError(f"qd0 must have the shape of q0 {q0.shape}, got {qd0.shape}")
+    n = getattr(system, "n_dof", None)
+    if n is not None and q0.shape != (n,):
+        raise ValueError(f"q0 must have shape ({n},) for this {n}-DoF system, got {q0.shape}")
+    leaves = _floating_leaves(system, controller, reference)
+    dtype = jnp.result_type(
+        *[x for x in (q0, qd0) if jnp.issubdtype(x.dtype, jnp.floating)], *leaves, float
+    )
+    return q0.astype(dtype), qd0.astype(dtype)
+
+
+# ------------------------------------------------------------------------------------------
+# The scan
+# ------------------------------------------------------------------------------------------
+
+
+def _select(pred, on_true, on_false):
+    """`where(pred, a, b)` over pytrees; PRNG keys always advance (a frozen key is harmless)."""
+
+    def sel(a, b):
+        if jax.dtypes.issubdtype(jnp.result_type(b), jax.dtypes.prng_key):
+            return b
+        return jnp.where(pred, a, b)
+
+    return jax.tree_util.tree_map(sel, on_true, on_false)
+
+
+def _init_carry(controller, q0, qd0, key) -> _Carry:
+    state = controller.init(q0, qd0, key=key)
+    return _Carry(q0, qd0, state, jnp.zeros((), bool), jnp.full((), -1, jnp.int32))
+
+
+def _advance(
+    system, controller, reference, carry: _Carry, q_safe, qd_safe, k0, cfg: _Config, steps: int
+):
+    """`steps` cycles from cycle index k0: `(carry, (tau, q, qd, q_ref, qd_ref))` with the
+    per-step outputs stacked, q and qd being the states after each step."""
+    dtype = carry.q.dtype
+    dt = cfg.dt
+
+    def step(carry: _Carry, k):
+        t = k.astype(dtype) * dt
+        ref = reference(t)
+        tau, cs = controller(t, carry.q, carry.qd, ref, carry.controller_state)
+        tau = jnp.asarray(tau)
+        if tau.shape != carry.q.shape:
+            raise ValueError(
+                f"the controller returned tau of shape {tau.shape}, expected {carry.q.shape}"
+            )
+        tau = tau.astype(dtype)
+        # Double where: after a divergence integrate from the safe initial state with zero
+        # torque, so the discarded branch stays finite and its (zero) cotangents stay finite.
+        frozen = carry.diverged
+        q_in = jnp.where(frozen, q_safe, carry.q)
+        qd_in = jnp.where(frozen, qd_safe, carry.qd)
+        tau_in = jnp.where(frozen, jnp.zeros_like(tau), tau)
+        qn, qdn = integrators.integrate(
+            system, q_in, qd_in, tau_in, dt, integrator=cfg.integrator, substeps=cfg.substeps
+        )
+        ok = (
+            jnp.all(jnp.isfinite(qn))
+            & jnp.all(jnp.isfinite(qdn))
+            & (jnp.max(jnp.abs(qn)) <= cfg.bound)
+            & (jnp.max(jnp.abs(qdn)) <= cfg.bound)
+        )
+        bad = frozen | ~ok
+        qn = jnp.where(bad, carry.q, qn)
+        qdn = jnp.where(bad, carry.qd, qdn)
+        cs = _select(bad, carry.controller_state, cs)
+        ds = jnp.where(~frozen & ~ok, (k + 1).astype(jnp.int32), carry.diverged_step)
+        tau_out = jnp.where(bad, jnp.zeros_like(tau), tau)
+        return _Carry(qn, qdn, cs, bad, ds), (tau_out, qn, qdn, ref.q, ref.qd)
+
+    ks = k0 + jnp.arange(steps, dtype=jnp.int32)
+    c = cfg.checkpoint
+    if c is None or c >= steps:
+        return jax.lax.scan(step, carry, ks)
+
+    # Chunks of c steps, each rematerialised in the backward pass: the outer scan stores one
+    # carry per chunk, the inner scan's residuals live only while its chunk is differentiated.
+    @functools.partial(jax.checkpoint, prevent_cse=False)
+    def chunk(carry, ks_chunk):
+        return jax.lax.scan(step, carry, ks_chunk)
+
+    n_chunks, rem = divmod(steps, c)
+    carry, ys = jax.lax.scan(chunk, carry, ks[: n_chunks * c].reshape(n_chunks, c))
+    ys = jax.tree_util.tree_map(lambda y: y.reshape((n_chunks * c,) + y.shape[2:]), ys)
+    if rem:
+        carry, ys_rem = chunk(carry, ks[n_chunks * c :])
+        ys = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), ys, ys_rem)
+    return carry, ys
+
+
+def _trajectory(
+    reference, q0, qd0, carry: _Carry, ys, cfg: _Config, steps_total: int
+) -> Trajectory:
+    tau, q, qd, q_ref, qd_ref = ys
+    ref_end = reference(jnp.asarray(steps_total, q0.dtype) * cfg.dt)
+    t = jnp.arange(steps_total + 1, dtype=q0.dtype) * cfg.dt
+    return Trajectory(
+        t=t,
+        q=jnp.concatenate([q0[None], q]),
+        qd=jnp.concatenate([qd0[None], qd]),
+        tau=tau,
+        q_ref=jnp.concatenate([q_ref, ref_end.q[None]]),
+        qd_ref=jnp.concatenate([qd_ref, ref_end.qd[None]]),
+        diverged=carry.diverged,
+        diverged_step=carry.diverged_step,
+    )
+
+
+def _rollout(system, controller, reference, q0, qd0, key, cfg: _Config) -> Trajectory:
+    carry = _init_carry(controller, q0, qd0, key)
+    carry, ys = _advance(system, controller, reference, carry, q0, qd0, 0, cfg, cfg.steps)
+    return _trajectory(reference, q0, qd0, carry, ys, cfg, cfg.steps)
+
+
+_rollout_jit = jax.jit(_rollout, static_argnames=("cfg",))
+
+
+def rollout(
+    system,
+    controller,
+    reference,
+    q0,
+    qd0=None,
+    *,
+    steps: int,
+    dt: float | None = None,
+    integrator: str = "euler",
+    substeps: int = 1,
+    key=None,
+    checkpoint: int | None = None,
+    bound: float = 1e4,
+) -> Trajectory:
+    """Simulate one closed loop for `steps` control cycles (a jitted `lax.scan`).
+
+    Args:
+        system: the plant, a `lagrax.dynamics.Chain` or `LagrangianSystem` (n DoF).
+        controller: an object with `init(q0, qd0, key=None) -> state` and
+            `__call__(t, q, qd, ref, state) -> (tau, state)`: `PID`, `ComputedTorque`, ...
+        reference: a reference (`Step`, `Quintic`, ...; called as `ref(t)`) or an (n,) array
+            (a constant setpoint).
+        q0, qd0: (n,) initial state (qd0 defaults to rest).
+        steps: number of control cycles T (static).
+        dt: control cycle, s (static; default the controller's `dt`; must equal it).
+        integrator: "euler" (semi-implicit, MJX's Euler) or "rk4" (static).
+        substeps: physics steps per control cycle (static).
+        key: PRNG key for the controller's sensor noise (`jax.random.key(seed)`).
+        checkpoint: None, or chunk length c for `jax.checkpoint` (bounded memory in reverse
+            mode for long horizons; static).
+        bound: largest accepted $|q_i|$, $|\\dot q_i|$; beyond it the rollout is flagged
+            diverged and frozen (static).
+
+    Returns:
+        A `Trajectory` (t, q, qd, tau, q_ref, qd_ref, diverged, diverged_step). Its dtype is the
+        common floating dtype of q0, the system, the controller and the reference.
+
+    Raises:
+        ValueError: on inconsistent static settings (dt, steps, integrator, ...), shapes that
+            do not match the system, or a controller option error.
+
+    Example:
+        >>> import jax.numpy as jnp
+        >>> from lagrax.dynamics import planar_two_link
+        >>> from lagrax.control import Step, make_pid
+        >>> pid = make_pid([960.0, 192.0], [2560.0, 512.0], [120.0, 24.0], dt=1e-3)
+        >>> arm, ref = planar_two_link(), Step(jnp.array([0.5, -0.3]))
+        >>> traj = rollout(arm, pid, ref, jnp.zeros(2), steps=2000)
+        >>> print(traj.q.shape, traj.tau.shape, bool(traj.diverged))
+        (2001, 2) (2000, 2) False
+        >>> print(jnp.abs(traj.error[-1]).max() < 1e-3)
+        True
+    """
+    cfg = _config(controller, dt, steps, integrator, substeps, checkpoint, bound)
+    reference = as_reference(reference)
+    q0, qd0 = _initial_state(system, controller, reference, q0, qd0)
+    return _rollout_jit(system, controller, reference, q0, qd0, key, cfg=cfg)
+
+
+# ------------------------------------------------------------------------------------------
+# Batches
+# ------------------------------------------------------------------------------------------
+
+
+def broadcast_batch(tree, size: int):
+    """Every array leaf of `tree` with a new leading axis of length `size` (a copy per batch
+    element), e.g. to vary one gain of an otherwise shared controller:
+    `broadcast_batch(pid, B).replace(kp=kps)` with kps of shape (B, n)."""
+    return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (size,) + jnp.shape(x)), tree)
+
+
+def _batch_size(args: dict, names: Sequence[str]) -> int:
+    sizes = {}
+    for name in names:
+        leaves = jax.tree_util.tree_leaves(args[name])
+        if not leaves:
+            raise ValueError(f"batched argument {name!r} has no arrays to batch over")
+        for leaf in leaves:
+            shape = jnp.shape(leaf)
+            if not shape:
+                raise ValueError(
+                    f"batched argument {name!r} has a scalar leaf; every leaf needs a leading "
+                    "batch axis"
+                )
+            sizes.setdefault(name, shape[0])
+            if shape[0] != sizes[name]:
+                raise ValueError(
+                    f"the leaves of batched argument {name!r} disagree on the batch size: "
+                    f"{shape[0]} vs {sizes[name]}"
+                )
+    if len(set(sizes.values())) != 1:
+        raise ValueError(f"batched arguments disagree on the batch size: {sizes}")
+    return next(iter(sizes.values()))
+
+
+def _pad(tree, pad: int):
+    def pad_leaf(x):
+        return jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)])
+
+    return jax.tree_util.tree_map(pad_leaf, tree)
+
+
+@functools.partial(jax.jit, static_argnames=("cfg", "axes"))
+def _batch_rollout_jit(system, controller, reference, q0, qd0, key, *, cfg, axes):
+    fn = functools.partial(_rollout, cfg=cfg)
+    return jax.vmap(fn, in_axes=axes)(system, controller, reference, q0, qd0, key)
+
+
+@functools.partial(jax.jit, static_argnames=("axes",))
+def _batch_init(controller, q0, qd0, key, *, axes):
+    return jax.vmap(_init_carry, in_axes=axes)(controller, q0, qd0, key)
+
+
+@functools.partial(jax.jit, static_argnames=("cfg", "steps", "axes"))
+def _batch_advance(system, controller, reference, carry, q0, qd0, k0, *, cfg, steps, axes):
+    def fn(system, controller, reference, carry, q0, qd0):
+        return _advance(system, controller, reference, carry, q0, qd0, k0, cfg, steps)
+
+    return jax.vmap(fn, in_axes=axes)(system, controller, reference, carry, q0, qd0)
+
+
+def batch_rollout(
+    system,
+    controller,
+    reference,
+    q0,
+    qd0=None,
+    *,
+    steps: int,
+    batched: Sequence[str] = ("q0",),
+    dt: float | None = None,
+    integrator: str = "euler",
+    substeps: int = 1,
+    key=None,
+    checkpoint: int | None = None,
+    bound: float = 1e4,
+    devices: Sequence[Any] | None = None,
+    chunk: int | None = None,
+    progress: Callable[[int], None] | None = None,
+) -> Trajectory:
+    """`rollout` over a batch: `jax.vmap` over the arguments named in `batched`, sharded over
+    devices with `jax.sharding` (a 1-D mesh over the batch axis).
+
+    Any mix of arguments may be batched: each named one carries a leading batch axis of the
+    same size B on every array leaf (build a batch of systems with `jax.vmap` of a builder, e.g.
+    `jax.vmap(with_payload, (None, 0))(arm, masses)`, or with `broadcast_batch`). The others
+    are shared. For patterns this does not cover (batching one leaf only), `jax.vmap(rollout)`
+    works directly: rollout is a pure function.
+
+    Sharding: with more than one device (default: all of `jax.devices()`), batched inputs are
+    placed with `NamedSharding(Mesh(devices, ("batch",)), P("batch"))` and shared ones
+    replicated, so XLA runs each device's slice of the batch locally; a batch that does not
+    divide evenly is padded with copies of its last element, which are dropped again.
+
+    Args:
+        system, controller, reference, q0, qd0, steps, dt, integrator, substeps, key,
+        checkpoint, bound: as in `rollout` (key may be a batch of keys: `batched=("key", ...)`,
+            e.g. `jax.random.split(jax.random.key(0), B)`).
+        batched: names among "system", "controller", "reference", "q0", "qd0", "key".
+        devices: the devices to shard over (default all); a single device disables sharding.
+        chunk: if given, run the horizon in chunks of this many cycles (one compiled chunk,
+            reused), calling `progress(cycles_done)` after each: for progress bars.
+        progress: callback for chunked runs.
+
+    Returns:
+        A `Trajectory` whose every field has a leading axis B.
+
+    Raises:
+        ValueError: for an unknown name in `batched`, batch sizes that disagree, or any error
+            `rollout` raises.
+    """
+    names = tuple(batched)
+    unknown = [b for b in names if b not in BATCHABLE]
+    if unknown or not names:
+        raise ValueError(f"batched must name some of {BATCHABLE}, got {tuple(batched)!r}")
+    cfg = _config(controller, dt, steps, integrator, substeps, checkpoint, bound)
+    reference = as_reference(reference)
+    if chunk is not None and (isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1):
+        raise ValueError(f"chunk must be None or a positive int (cycles per call), got {chunk!r}")
+    if "qd0" in names and qd0 is None:
+        raise ValueError("batched names 'qd0' but qd0 is None")
+    if "key" in names and key is None:
+        raise ValueError("batched names 'key' but key is None")
+    q0 = jnp.asarray(q0)
+    if qd0 is None:
+        qd0 = jnp.zeros(
+            q0.shape[-1:], q0.dtype if jnp.issubdtype(q0.dtype, jnp.floating) else float
+        )
+    args = {
+        "system": system,
+        "controller": controller,
+        "reference": reference,
+        "q0": q0,
+        "qd0": jnp.asarray(qd0),
+        "key": key,
+    }
+    B = _batch_size(args, names)
+
+    # Dtype and shape checks on one element (cheap, unbatched), then cast the batch alike.
+    one = {
+        k: (jax.tree_util.tree_map(lambda x: x[0], v) if k in names else v) for k, v in args.items()
+    }
+    q_one, _ = _initial_state(
+        one["system"], one["controller"], one["reference"], one["q0"], one["qd0"]
+    )
+    args["q0"] = args["q0"].astype(q_one.dtype)
+    args["qd0"] = args["qd0"].astype(q_one.dtype)
+
+    devices = list(jax.devices()) if devices is None else list(devices)
+    pad = (-B) % len(devices) if len(devices) > 1 else 0
+    if pad:
+        args = {k: (_pad(v, pad) if k in names else v) for k, v in args.items()}
+    if len(devices) > 1:
+        mesh = jax.sharding.Mesh(np.asarray(devices), ("batch",))
+        spec = jax.sharding.PartitionSpec
+        shard = jax.sharding.NamedSharding(mesh, spec("batch"))
+        replicated = jax.sharding.NamedSharding(mesh, spec())
+        args = {k: jax.device_put(v, shard if k in names else replicated) for k, v in args.items()}
+    axes = tuple(0 if k in names else None for k in BATCHABLE)
+    a = [args[k] for k in BATCHABLE]
+
+    if chunk is None or chunk >= cfg.steps:
+        traj = _batch_rollout_jit(*a, cfg=cfg, axes=axes)
+        if progress is not None:
+            progress(cfg.steps)
+    else:
+        system_, controller_, reference_, q0_, qd0_, key_ = a
+        init_axes = (axes[1], axes[3], axes[4], axes[5])
+        if any(ax is not None for ax in init_axes):
+            carry = _batch_init(controller_, q0_, qd0_, key_, axes=init_axes)
+        else:  # only the system or the reference is batched: one initial carry for all
+            carry = broadcast_batch(_init_carry(controller_, q0_, qd0_, key_), B + pad)
+        adv_axes = (axes[0], axes[1], axes[2], 0, axes[3], axes[4])
+        pieces, done = [], 0
+        while done < cfg.steps:
+            n = min(chunk, cfg.steps - done)
+            carry, ys = _batch_advance(
+                system_,
+                controller_,
+                reference_,
+                carry,
+                q0_,
+                qd0_,
+                done,
+                cfg=cfg,
+                steps=n,
+                axes=adv_axes,
+            )
+            pieces.append(ys)
+            done += n
+            if progress is not None:
+                progress(done)
+        ys = jax.tree_util.tree_map(lambda *p: jnp.concatenate(p, axis=1), *pieces)
+        finish = jax.vmap(
+            lambda r, q0, qd0, c, y: _trajectory(r, q0, qd0, c, y, cfg, cfg.steps),
+            in_axes=(axes[2], axes[3], axes[4], 0, 0),
+        )
+        traj = finish(reference_, q0_, qd0_, carry, ys)
+    if pad:
+        traj = jax.tree_util.tree_map(lambda x: x[:B], traj)
+    return traj
