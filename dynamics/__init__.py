@@ -26,6 +26,21 @@ from lagrax.dynamics.lagrangian import (
     mass_matrix,
     potential_energy,
 )
+from lagrax.dynamics.mjx import (
+    INERTIA_EPS,
+    MjxRollout,
+    compare_dynamics,
+    dynamics_errors,
+    from_mjcf,
+    from_urdf,
+    load_model,
+    mjx_dynamics,
+    mjx_model,
+    mjx_rollout,
+    model_names,
+    model_xml,
+    to_mjcf,
+)
 
 __all__ = [
     "PRISMATIC",
@@ -50,4 +65,18 @@ __all__ = [
     "potential_energy",
     "random_chain",
     "space_jacobian",
+    # the MJX bridge (dynamics/mjx.py)
+    "INERTIA_EPS",
+    "MjxRollout",
+    "compare_dynamics",
+    "dynamics_errors",
+    "from_mjcf",
+    "from_urdf",
+    "load_model",
+    "mjx_dynamics",
+    "mjx_model",
+    "mjx_rollout",
+    "model_names",
+    "model_xml",
+    "to_mjcf",
 ]
