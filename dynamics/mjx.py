@@ -69,9 +69,16 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from lagrax.dynamics import chain as _chain
-from lagrax.dynamics.lagrangian import bias, forward_dynamics, gravity, mass_matrix
 from mujoco import mjx as _mjx
+
+from lagrax.dynamics import chain as _chain
+from lagrax.dynamics.lagrangian import (
+    bias,
+    coriolis_matrix,
+    forward_dynamics,
+    gravity,
+    mass_matrix,
+)
 
 __all__ = [
     "from_mjcf",
@@ -231,11 +238,11 @@ def _refuse_unsupported(m: mujoco.MjModel, *, ignore_contacts: bool, ignore_limi
         limits_on = constraints_on and not _disabled(m, _DSBL.mjDSBL_LIMIT)
         if limits_on and m.jnt_limited[j] and not ignore_limits:
             raise NotImplementedError(
-                f"{joint} is limited (range [{m.jnt_range[j, 0]:g}, {m.jnt_range[j, 1]:g}]) and constraints are enabled; lagrax "
-                f"does not model joint limits. Remove the range, disable limits (<option><flag "
-                f'limit="disable"/></option>, or model.opt.disableflags |= '
-                f"mujoco.mjtDisableBit.mjDSBL_LIMIT on an MjModel), or pass ignore_limits=True "
-                f"to read the free dynamics"
+                f"{joint} is limited (range [{m.jnt_range[j, 0]:g}, {m.jnt_range[j, 1]:g}]) and "
+                f"constraints are enabled; lagrax does not model joint limits. Remove the range, "
+                f'disable limits (<option><flag limit="disable"/></option>, or '
+                f"model.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_LIMIT on an MjModel), or "
+                f"pass ignore_limits=True to read the free dynamics"
             )
     for b in range(1, m.nbody):
         if m.body_gravcomp[b] != 0.0:
@@ -719,10 +726,10 @@ def _state_for(m, q, qd, tau):
 def mjx_dynamics(mjx_model, q, qd, tau) -> dict[str, jax.Array]:
     """MJX's dynamics quantities at one state, in lagrax's names.
 
-    Two `mjx.forward` calls: at (q, qd, tau) for M (`mjx.full_m`), the bias
-    $h = C\\dot q + G$ (`qfrc_bias`) and the forward dynamics $\\ddot q$ (`qacc`), and at
-    (q, 0) for $G$ (`qfrc_bias` with zero velocity). MJX never forms C; `coriolis` is
-    $C(q, \\dot q)\\, \\dot q = h - G$.
+    `mjx.forward` at (q, qd, tau) gives M (`mjx.full_m`), the bias $h = C\\dot q + G$
+    (`qfrc_bias`, recursive Newton-Euler) and the forward dynamics $\\ddot q$ (`qacc`); then
+    `mjx.fwd_velocity` with qvel = 0 on the same positions gives $G$ (`qfrc_bias` at rest).
+    MJX never forms C; `coriolis` is $C(q, \\dot q)\\, \\dot q = h - G$.
 
     Args:
         mjx_model: an `mjx.Model` with nv = n (hinge/slide joints).
@@ -732,7 +739,7 @@ def mjx_dynamics(mjx_model, q, qd, tau) -> dict[str, jax.Array]:
         dict with "mass_matrix" (n, n), "bias", "gravity", "coriolis", "forward_dynamics" (n,).
     """
     d = _mjx.forward(mjx_model, _state_for(mjx_model, q, qd, tau))
-    d0 = _mjx.forward(mjx_model, _state_for(mjx_model, q, jnp.zeros_like(qd), tau))
+    d0 = _mjx.fwd_velocity(mjx_model, d.replace(qvel=jnp.zeros_like(d.qvel)))
     return {
         "mass_matrix": _mjx.full_m(mjx_model, d),
         "bias": d.qfrc_bias,
@@ -743,13 +750,12 @@ def mjx_dynamics(mjx_model, q, qd, tau) -> dict[str, jax.Array]:
 
 
 def _lagrax_dynamics(chain, q, qd, tau) -> dict[str, jax.Array]:
-    h = bias(chain, q, qd)
-    G = gravity(chain, q)
+    """lagrax's public functions, each on its own (so each is checked)."""
     return {
         "mass_matrix": mass_matrix(chain, q),
-        "bias": h,
-        "gravity": G,
-        "coriolis": h - G,
+        "bias": bias(chain, q, qd),
+        "gravity": gravity(chain, q),
+        "coriolis": coriolis_matrix(chain, q, qd) @ qd,
         "forward_dynamics": forward_dynamics(chain, q, qd, tau),
     }
 
@@ -760,9 +766,11 @@ _QUANTITIES = ("mass_matrix", "bias", "gravity", "coriolis", "forward_dynamics")
 def dynamics_errors(chain, mjx_model, q, qd, tau) -> dict[str, jax.Array]:
     """Errors of lagrax's dynamics against MJX's at one state (pure; batch with `jax.vmap`).
 
-    For each quantity X in "mass_matrix", "bias", "gravity", "coriolis" ($C \\dot q$) and
-    "forward_dynamics", the absolute error $\\max |X_{lagrax} - X_{MJX}|$ (over entries) and the
-    normwise relative error $\\max |X_{lagrax} - X_{MJX}| / \\max |X_{MJX}|$ (0 where both are 0).
+    For each quantity X in "mass_matrix" (M), "bias" ($h = C \\dot q + G$), "gravity" (G),
+    "coriolis" ($C \\dot q$: lagrax's Christoffel-symbol `coriolis_matrix` times $\\dot q$ against
+    MJX's $h - G$, as MJX never forms C) and "forward_dynamics" ($\\ddot q$): the absolute
+    error $\\max |X_{lagrax} - X_{MJX}|$ (over entries) and the normwise relative error
+    $\\max |X_{lagrax} - X_{MJX}| / \\max |X_{MJX}|$ (0 where both are 0).
 
     Args:
         chain: the lagrax chain.
@@ -795,7 +803,7 @@ def _batch_errors(chain, mjx_model, qs, qds, taus):
     return jax.vmap(dynamics_errors, in_axes=(None, None, 0, 0, 0))(chain, mjx_model, qs, qds, taus)
 
 
-def compare_dynamics(chain, mjx_model, qs, qds, taus) -> dict[str, float]:
+def compare_dynamics(chain, mjx_model, qs, qds, taus, *, per_state: bool = False) -> dict:
     """Largest errors of lagrax's M, h, G, C qd and forward dynamics against MJX over a batch.
 
     `jax.vmap` of `dynamics_errors` over the states, jitted (the compiled function is reused
@@ -806,10 +814,13 @@ def compare_dynamics(chain, mjx_model, qs, qds, taus) -> dict[str, float]:
         chain: the lagrax chain.
         mjx_model: its MJX model (e.g. `mjx_model(chain)[1]`).
         qs, qds, taus: (B, n) states and generalised forces.
+        per_state: return each state's errors, (B,) arrays, instead of the maxima (for
+            histograms; the same compiled function).
 
     Returns:
-        dict with "<quantity>_abs" and "<quantity>_rel" (Python floats, the maxima over the
-        batch) for the quantities of `dynamics_errors`, and "states" = B.
+        dict with "<quantity>_abs" and "<quantity>_rel" for the quantities of
+        `dynamics_errors` (Python floats, the maxima over the batch, or (B,) numpy arrays if
+        `per_state`), and "states" = B.
 
     Example:
         >>> arm = load_model("two_link")
@@ -824,7 +835,8 @@ def compare_dynamics(chain, mjx_model, qs, qds, taus) -> dict[str, float]:
             f"qs, qds, taus must all have shape (B, n), got {qs.shape}, {qds.shape}, {taus.shape}"
         )
     errors = _batch_errors(chain, mjx_model, qs, qds, taus)
-    out: dict[str, float] = {k: float(jnp.max(v)) for k, v in errors.items()}
+    reduce = np.asarray if per_state else (lambda v: float(jnp.max(v)))
+    out: dict = {k: reduce(v) for k, v in errors.items()}
     out["states"] = int(qs.shape[0])
     return out
 

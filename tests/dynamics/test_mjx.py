@@ -17,16 +17,15 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
+
 from lagrax.dynamics import (
     INERTIA_EPS,
     MjxRollout,
     bias,
     compare_dynamics,
-    dynamics_errors,
     forward_dynamics,
     from_mjcf,
     from_urdf,
-    gravity,
     link_poses,
     load_model,
     make_chain,
@@ -446,7 +445,7 @@ CHILD = """<body name="link2" pos="0 0 -1"><joint name="hinge2" {}/>
 SIBLING = """<body name="link3" pos="0 0 -1"><joint name="hinge3"/>
                <geom name="rod3" size="0.1" mass="1"/></body>"""
 NO_CONTACT_CHILD = """<body name="link2" pos="0 0 -1"><joint name="hinge2"/>
-                        <geom name="rod2" size="0.1" mass="1" contype="0" conaffinity="0"/></body>"""
+    <geom name="rod2" size="0.1" mass="1" contype="0" conaffinity="0"/></body>"""
 CONSTRAINTS_ON = '<flag contact="disable"/>'
 
 REFUSED = {
@@ -456,7 +455,8 @@ REFUSED = {
     ),
     "free joint": (
         model(
-            extra='<worldbody><body name="box"><freejoint name="f"/><geom size="1"/></body></worldbody>'
+            extra='<worldbody><body name="box"><freejoint name="f"/><geom size="1"/></body>'
+            "</worldbody>"
         ),
         r"joint 'f' \(in body 'box'\) is a free joint",
     ),
@@ -470,7 +470,8 @@ REFUSED = {
     ),
     "two chains": (
         model(
-            extra='<worldbody><body name="other"><joint name="h"/><geom size=".1"/></body></worldbody>'
+            extra='<worldbody><body name="other"><joint name="h"/><geom size=".1"/></body>'
+            "</worldbody>"
         ),
         r"bodies 'link1' and 'other' both hang from the world",
     ),
@@ -505,12 +506,14 @@ REFUSED = {
     ),
     "contact": (
         model(CHILD.format(""), option='<flag filterparent="disable"/>'),
-        r"contacts are enabled and geom 'rod1' of body 'link1' can collide with geom 'rod2' of body 'link2'",
+        r"contacts are enabled and geom 'rod1' of body 'link1' can collide with "
+        r"geom 'rod2' of body 'link2'",
     ),
     "contact with the world": (
         model(
             option="",
-            extra='<worldbody><geom name="floor" type="plane" size="5 5 1" pos="0 0 -3"/></worldbody>',
+            extra='<worldbody><geom name="floor" type="plane" size="5 5 1" pos="0 0 -3"/>'
+            "</worldbody>",
         ),
         r"geom 'floor' of body 'world' can collide with geom 'rod1' of body 'link1'",
     ),
@@ -531,8 +534,9 @@ REFUSED = {
         r"fluid density=1.2",
     ),
     "mocap": (
-        """<mujoco><option><flag contact="disable"/></option><worldbody><body name="hand" mocap="true">
-        <body name="finger"><joint name="j"/><geom size=".1"/></body></body></worldbody></mujoco>""",
+        """<mujoco><option><flag contact="disable"/></option><worldbody>
+        <body name="hand" mocap="true"><body name="finger"><joint name="j"/><geom size=".1"/></body>
+        </body></worldbody></mujoco>""",
         r"body 'hand' is a mocap body carrying the chain",
     ),
 }
@@ -613,7 +617,8 @@ def test_malformed_source_is_a_value_error(source, message):
 def test_malformed_file_names_the_file_and_line(tmp_path):
     path = tmp_path / "broken.xml"
     path.write_text(
-        '<mujoco>\n<worldbody>\n<body>\n<joint type="hinge" axis="0 0 0"/>\n</body></worldbody></mujoco>'
+        '<mujoco>\n<worldbody>\n<body>\n<joint type="hinge" axis="0 0 0"/>\n'
+        "</body></worldbody></mujoco>"
     )
     with pytest.raises(ValueError, match=r"(?s)could not compile '.*broken.xml'.*line 4"):
         from_mjcf(path)
@@ -629,16 +634,19 @@ URDF = """<?xml version="1.0"?>
   <link name="link1">
     <inertial><origin xyz="0 0 0.2" rpy="0.1 0.2 0.3"/><mass value="1"/>
       <inertia ixx="0.02" iyy="0.03" izz="0.04" ixy="0.001" ixz="0" iyz="0"/></inertial>
-    <collision><origin xyz="0 0 0.2"/><geometry><cylinder radius="0.03" length="0.4"/></geometry></collision>
+    <collision><origin xyz="0 0 0.2"/>
+      <geometry><cylinder radius="0.03" length="0.4"/></geometry></collision>
   </link>
   <link name="link2">
     <inertial><origin xyz="0.1 0 0"/><mass value="0.5"/>
       <inertia ixx="0.002" iyy="0.003" izz="0.004" ixy="0" ixz="0" iyz="0"/></inertial>
   </link>
   <joint name="j1" type="revolute"><parent link="base"/><child link="link1"/>
-    <origin xyz="0 0 0.1" rpy="0 0 0.5"/><axis xyz="0 1 0"/><limit lower="-1" upper="1" effort="10" velocity="1"/></joint>
+    <origin xyz="0 0 0.1" rpy="0 0 0.5"/><axis xyz="0 1 0"/>
+    <limit lower="-1" upper="1" effort="10" velocity="1"/></joint>
   <joint name="j2" type="prismatic"><parent link="link1"/><child link="link2"/>
-    <origin xyz="0 0 0.4"/><axis xyz="1 0 0"/><limit lower="-1" upper="1" effort="10" velocity="1"/></joint>
+    <origin xyz="0 0 0.4"/><axis xyz="1 0 0"/>
+    <limit lower="-1" upper="1" effort="10" velocity="1"/></joint>
 </robot>
 """
 
