@@ -20,7 +20,7 @@ the resulting divergence per batch element (`Trajectory.diverged`) rather than r
 """
 
 import jax
-
+import jax.numpy as jnp
 from lagrax.dynamics import forward_dynamics
 
 __all__ = ["INTEGRATORS", "euler_step", "rk4_step", "integrate"]
@@ -79,13 +79,22 @@ def rk4_step(system, q, qd, tau, dt):
     Returns:
         `(q_next, qd_next)`, each (n,).
     """
-    u = qd
-    a = forward_dynamics(system, q, qd, tau)
-    sum_u, sum_a = _RK4_B[0] * u, _RK4_B[0] * a
-    for ai, bi in zip(_RK4_A, _RK4_B[1:], strict=True):
-        x, u = q + (ai * u) * dt, qd + (ai * a) * dt
+    # The four stages as one loop body, so the dynamics are traced and compiled once (a
+    # 6-joint chain's forward dynamics is a large graph; four inlined copies compile ~4x
+    # longer). Stage 1 uses c = 0 and a zero previous slope: x = q + 0 and u = qd + 0 exactly,
+    # and the sums start from 0 + b_1 k_1 = b_1 k_1, so the rounding is MJX's.
+    dtype = jnp.result_type(q, qd)
+    c = jnp.asarray((0.0,) + _RK4_A, dtype)
+    b = jnp.asarray(_RK4_B, dtype)
+
+    def stage(i, carry):
+        u, a, sum_u, sum_a = carry
+        x, u = q + (c[i] * u) * dt, qd + (c[i] * a) * dt
         a = forward_dynamics(system, x, u, tau)
-        sum_u, sum_a = sum_u + bi * u, sum_a + bi * a
+        return u, a, sum_u + b[i] * u, sum_a + b[i] * a
+
+    zero = jnp.zeros_like(qd)
+    _, _, sum_u, sum_a = jax.lax.fori_loop(0, 4, stage, (zero, zero, zero, zero))
     return q + dt * sum_u, qd + dt * sum_a
 
 
@@ -117,7 +126,7 @@ def integrate(system, q, qd, tau, dt, *, integrator: str = "euler", substeps: in
     def body(_, state):
         return step(system, *state, tau, h)
 
-    return jax.lax.fori_loop(0, substeps, body, (q, qd), unroll=True)
+    return jax.lax.fori_loop(0, substeps, body, (q, qd))
 
 
 def _step_function(integrator: str):

@@ -397,7 +397,7 @@ def _check_gain(K, name: str, n: int) -> None:
         raise ValueError(
             f"PID.{name} must be floating (gains are tuned by gradient), got {jnp.result_type(K)}"
         )
-    if _concrete(K) and not bool(jnp.all(jnp.isfinite(jnp.asarray(K)))):
+    if _concrete(K) and not np.all(np.isfinite(np.asarray(K))):
         raise ValueError(f"PID.{name} has non-finite entries: {K}")
 
 

@@ -24,6 +24,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 __all__ = [
     "ReferenceValue",
@@ -96,7 +97,8 @@ def _polynomial(coeffs, sigma, inside, duration):
 
 def _check_duration(duration):
     duration = _scalar(duration, "duration")
-    if not isinstance(duration, jax.core.Tracer) and not bool(duration > 0):
+    # numpy, not jnp: inside a trace a jnp comparison of even a constant is staged out
+    if not isinstance(duration, jax.core.Tracer) and not np.asarray(duration) > 0:
         raise ValueError(f"duration must be positive (seconds), got {float(duration)}")
     return duration
 
@@ -370,7 +372,7 @@ def sampled(t, q, qd=None, qdd=None) -> Sampled:
             f"and q {q.shape}"
         )
     t = t.astype(q.dtype)
-    if not isinstance(t, jax.core.Tracer) and not bool(jnp.all(jnp.diff(t) > 0)):
+    if not isinstance(t, jax.core.Tracer) and not np.all(np.diff(np.asarray(t)) > 0):
         raise ValueError("sampled needs strictly increasing sample times t")
     if qd is None:
         qd = jnp.gradient(q, t, axis=0)

@@ -36,7 +36,6 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-
 from lagrax.control import integrators
 from lagrax.control.reference import as_reference
 

@@ -12,7 +12,6 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
-
 from lagrax.dynamics import chain as _chain
 
 __all__ = ["with_payload", "scale_masses"]
@@ -62,7 +61,9 @@ def with_payload(arm: _chain.Chain, mass, offset=None) -> _chain.Chain:
         raise ValueError(f"payload mass must be a scalar (kg), got shape {mass.shape}")
     r = jnp.zeros(3, dtype) if offset is None else jnp.asarray(offset, dtype)
     if r.shape != (3,):
-        raise ValueError(f"payload offset must have shape (3,) (in the last link's frame), got {r.shape}")
+        raise ValueError(
+            f"payload offset must have shape (3,) (in the last link's frame), got {r.shape}"
+        )
     if _concrete(mass, r):
         if not np.isfinite(float(mass)) or float(mass) < 0:
             raise ValueError(f"payload mass must be finite and >= 0 kg, got {float(mass)}")

@@ -1,0 +1,307 @@
+"""Closed-loop rollouts: MJX parity, divergence flags, gradients, transforms, batches, errors."""
+
+import importlib
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+from lagrax.control import (
+    Step,
+    Trajectory,
+    batch_rollout,
+    broadcast_batch,
+    make_pid,
+    rollout,
+)
+from lagrax.dynamics import LagrangianSystem, planar_two_link
+from lagrax.dynamics.payload import with_payload
+
+rollout_module = importlib.import_module("lagrax.control.rollout")  # the name is the function
+
+DT = 1e-3
+STEPS = 300
+
+
+def _coupled_lagrangian(q, qd, m):
+    """A cheap 2-DoF system with a load mass m (compiles in a fraction of a chain's time), for
+    the tests of the rollout's own logic."""
+    M11, M12, M22 = 2.0 + m + jnp.cos(q[1]), 0.5 * jnp.cos(q[1]), 1.0 + m
+    K = 0.5 * (M11 * qd[0] ** 2 + 2 * M12 * qd[0] * qd[1] + M22 * qd[1] ** 2)
+    return K - 9.81 * (1.0 + m) * jnp.sin(q[0])
+
+
+def cheap(m=0.0):
+    return LagrangianSystem(_coupled_lagrangian, 2, params=jnp.asarray(m))
+
+
+CHEAP = cheap()
+KP, KI, KD = [960.0, 192.0], [2560.0, 512.0], [120.0, 24.0]
+TARGET = jnp.array([0.5, -0.3])
+
+
+@pytest.fixture(scope="module")
+def arm():
+    return planar_two_link()
+
+
+@pytest.fixture(scope="module")
+def pid():
+    return make_pid(KP, KI, KD, dt=DT)
+
+
+@pytest.fixture(scope="module")
+def ref():
+    return Step(TARGET)
+
+
+def _cost(traj: Trajectory):
+    """Mean squared tracking error over the valid samples (a diverged tail counts nothing)."""
+    w = traj.valid[..., None]
+    return jnp.sum(jnp.where(w, traj.error**2, 0.0)) / jnp.maximum(jnp.sum(w), 1)
+
+
+def test_lecture_pid_equals_the_same_closed_loop_in_mjx(arm, pid, ref):
+    """The issue's acceptance check: 2,000 steps at dt = 1 ms, Euler, float64, to 1e-8."""
+    mjx_bridge = pytest.importorskip("lagrax.dynamics.mjx")
+    chain = mjx_bridge.load_model("two_link")
+    _, m = mjx_bridge.mjx_model(chain)
+    q0 = jnp.array([0.1, -0.2])
+
+    def controller(t, q, qd, state):
+        return pid(t, q, qd, ref(t), state)
+
+    theirs = mjx_bridge.mjx_rollout(
+        m, q0, jnp.zeros(2), dt=DT, steps=2000, controller=controller, controller_state=pid.init(q0)
+    )
+    ours = rollout(chain, pid, ref, q0, steps=2000)
+    assert not bool(ours.diverged) and bool(theirs.finite)
+    np.testing.assert_allclose(ours.q, theirs.q, atol=1e-8, rtol=0)
+    np.testing.assert_allclose(ours.qd, theirs.qd, atol=1e-8, rtol=0)
+    np.testing.assert_allclose(ours.tau, theirs.tau, atol=1e-8, rtol=0)
+
+
+def test_trajectory_fields(pid, ref):
+    q0 = jnp.array([0.1, -0.2])
+    traj = rollout(CHEAP, pid, ref, q0, steps=STEPS)
+    T = STEPS
+    assert traj.t.shape == (T + 1,) and traj.q.shape == (T + 1, 2) and traj.qd.shape == (T + 1, 2)
+    assert traj.tau.shape == (T, 2) and traj.q_ref.shape == (T + 1, 2)
+    assert (
+        traj.q.dtype == jnp.float64 and traj.diverged.shape == () and int(traj.diverged_step) == -1
+    )
+    np.testing.assert_allclose(traj.t, np.arange(T + 1) * DT, rtol=1e-15)
+    np.testing.assert_array_equal(traj.q[0], q0)
+    np.testing.assert_array_equal(traj.q_ref, np.broadcast_to(TARGET, (T + 1, 2)))
+    # the first torque is the PID's at the initial state (finite-difference velocity 0)
+    e = TARGET - q0
+    np.testing.assert_allclose(traj.tau[0], np.array(KP) * e + np.array(KI) * e * DT, rtol=1e-14)
+    assert bool(jnp.all(traj.valid))
+
+
+def test_unstable_gains_are_flagged_exactly_and_the_rest_are_right(pid, ref):
+    # dt kd / lambda_min(M) >> 2 for the second and fourth elements.
+    kd = jnp.array([KD, [120.0, 3000.0], [60.0, 12.0], [1200.0, 2400.0]])
+    pids = broadcast_batch(pid, 4).replace(kd=kd)
+    batch = batch_rollout(CHEAP, pids, ref, jnp.zeros(2), steps=STEPS, batched=("controller",))
+    np.testing.assert_array_equal(batch.diverged, [False, True, False, True])
+    steps = np.asarray(batch.diverged_step)
+    assert np.all(steps[[1, 3]] > 0) and np.all(steps[[0, 2]] == -1)
+    # no NaN or inf anywhere, so batch statistics stay finite
+    for leaf in jax.tree_util.tree_leaves(batch):
+        assert bool(jnp.all(jnp.isfinite(leaf)))
+    assert np.isfinite(float(jnp.mean(batch.q)))
+    # frozen after divergence, zero torque recorded
+    k = int(batch.diverged_step[1])
+    np.testing.assert_array_equal(
+        batch.q[1, k:], np.broadcast_to(batch.q[1, k - 1], batch.q[1, k:].shape)
+    )
+    np.testing.assert_array_equal(batch.tau[1, k - 1 :], 0.0)
+    # vmap equals a loop for the stable ones
+    for i in (0, 2):
+        single = rollout(CHEAP, pid.replace(kd=kd[i]), ref, jnp.zeros(2), steps=STEPS)
+        np.testing.assert_allclose(batch.q[i], single.q, rtol=1e-13, atol=1e-13)
+
+
+def test_gradient_of_a_batch_with_a_diverged_member_is_finite(pid, ref):
+    kd = jnp.array([KD, [120.0, 3000.0]])
+
+    def cost(kd):
+        pids = broadcast_batch(pid, 2).replace(kd=kd)
+        traj = batch_rollout(CHEAP, pids, ref, jnp.zeros(2), steps=STEPS, batched=("controller",))
+        return jnp.mean(jax.vmap(_cost)(traj))
+
+    g = jax.grad(cost)(kd)
+    assert bool(jnp.all(jnp.isfinite(g))), g
+    assert bool(jnp.any(g[0] != 0))
+
+
+@pytest.fixture(scope="module")
+def cost_fn(arm, ref):
+    """Cost as a function of (gains, payload, q0, target): one compiled function reused."""
+
+    def cost(params):
+        plant = with_payload(arm, params["payload"])
+        controller = make_pid(KP, KI, KD, dt=DT).replace(**params["gains"])
+        traj = rollout(plant, controller, Step(params["target"]), params["q0"], steps=STEPS)
+        return _cost(traj)
+
+    return cost
+
+
+@pytest.fixture(scope="module")
+def params():
+    return {
+        "gains": {"kp": jnp.array(KP) / 4, "ki": jnp.array(KI) / 4, "kd": jnp.array(KD) / 2},
+        "payload": jnp.asarray(0.3),
+        "q0": jnp.array([0.1, -0.2]),
+        "target": TARGET,
+    }
+
+
+def test_gradient_matches_central_differences(cost_fn, params):
+    """Gains, system parameter (payload mass), initial state and reference, against
+    central finite differences of the same jitted cost."""
+    g = jax.jit(jax.grad(cost_fn))(params)
+    f = jax.jit(cost_fn)
+    leaves, treedef = jax.tree_util.tree_flatten(params)
+    grads = jax.tree_util.tree_leaves(g)
+    for i, (x, gx) in enumerate(zip(leaves, grads, strict=True)):
+        flat = np.atleast_1d(np.asarray(x))
+        for j in range(flat.size):
+            h = 1e-6 * max(1.0, abs(flat[j]))
+
+            def shifted(delta, i=i, j=j):
+                new = list(leaves)
+                v = np.atleast_1d(np.array(leaves[i], dtype=np.float64))
+                v[j] += delta
+                new[i] = jnp.asarray(v.reshape(np.shape(leaves[i])))
+                return float(f(jax.tree_util.tree_unflatten(treedef, new)))
+
+            fd = (shifted(h) - shifted(-h)) / (2 * h)
+            np.testing.assert_allclose(np.atleast_1d(np.asarray(gx))[j], fd, rtol=2e-5, atol=1e-10)
+
+
+def test_forward_mode_and_checkpointed_reverse_mode_agree(ref, params):
+    def cost(gains, checkpoint=None):
+        controller = make_pid(KP, KI, KD, dt=DT).replace(**gains)
+        traj = rollout(CHEAP, controller, ref, params["q0"], steps=STEPS, checkpoint=checkpoint)
+        return _cost(traj)
+
+    gains = params["gains"]
+    reverse = jax.grad(cost)(gains)
+    forward = jax.jacfwd(cost)(gains)
+    chunked = jax.grad(lambda g: cost(g, checkpoint=64))(gains)  # 4 chunks of 64 + 44
+    for k in gains:
+        assert bool(jnp.all(reverse[k] != 0))
+        np.testing.assert_allclose(forward[k], reverse[k], rtol=1e-10)
+        np.testing.assert_allclose(chunked[k], reverse[k], rtol=1e-12)
+
+
+def test_jit_equals_eager(pid, ref):
+    q0 = jnp.array([0.1, -0.2])
+    jitted = rollout(CHEAP, pid, ref, q0, steps=5)
+    with jax.disable_jit():
+        eager = rollout(CHEAP, pid, ref, q0, steps=5)
+    for a, b in zip(
+        jax.tree_util.tree_leaves(jitted), jax.tree_util.tree_leaves(eager), strict=True
+    ):
+        np.testing.assert_allclose(a, b, rtol=1e-13, atol=1e-15)
+
+
+def test_no_retrace_on_new_values_or_after_an_optax_update(pid, ref):
+    q0 = jnp.zeros(2)
+    rollout(CHEAP, pid, ref, q0, steps=STEPS)
+    size = rollout_module._rollout_jit._cache_size()
+    rollout(CHEAP, pid.replace(kp=pid.kp * 1.1), ref, q0 + 0.1, steps=STEPS)
+    optimizer = optax.adam(1e-2)
+    gains = pid.gains
+    state = optimizer.init(gains)
+    grads = jax.tree_util.tree_map(jnp.ones_like, gains)
+    updates, state = optimizer.update(grads, state)
+    gains = optax.apply_updates(gains, updates)
+    rollout(CHEAP, pid.replace(**gains), ref, q0, steps=STEPS)
+    rollout(cheap(1.0), pid, Step(jnp.array([0.1, 0.2])), q0, steps=STEPS)
+    assert rollout_module._rollout_jit._cache_size() == size
+
+
+def test_batch_over_systems_states_and_keys_equals_a_loop(ref):
+    pid = make_pid(KP, KI, KD, dt=DT, noise_std=1e-3)
+    masses = jnp.array([0.0, 0.5, 2.0])
+    systems = jax.vmap(cheap)(masses)
+    q0s = jnp.array([[0.0, 0.0], [0.1, 0.0], [0.0, -0.1]])
+    keys = jax.random.split(jax.random.key(0), 3)
+    args = dict(steps=100, key=keys, batched=("system", "q0", "key"))
+    batch = batch_rollout(systems, pid, ref, q0s, **args)
+    chunked = batch_rollout(systems, pid, ref, q0s, chunk=50, **args)
+    for i in range(3):
+        single = rollout(cheap(masses[i]), pid, ref, q0s[i], steps=100, key=keys[i])
+        np.testing.assert_allclose(batch.q[i], single.q, rtol=1e-13, atol=1e-13)
+    leaves = zip(jax.tree_util.tree_leaves(batch), jax.tree_util.tree_leaves(chunked), strict=True)
+    for a, b in leaves:
+        np.testing.assert_allclose(a, b, rtol=1e-13, atol=1e-13)
+    other_key = rollout(CHEAP, pid, ref, q0s[0], steps=100, key=keys[1])
+    assert not np.allclose(batch.q[0], other_key.q)
+
+
+SHARDED = textwrap.dedent(
+    """
+    import jax, jax.numpy as jnp, numpy as np
+    jax.config.update("jax_enable_x64", True)
+    assert len(jax.devices()) == 4, jax.devices()
+    from lagrax.control import Step, batch_rollout, make_pid
+    from lagrax.dynamics import LagrangianSystem
+
+    def L(q, qd):  # a cheap 2-DoF system: this test is about the sharding
+        return 0.5 * ((2.0 + jnp.cos(q[1])) * qd[0] ** 2 + qd[1] ** 2) - 9.81 * jnp.sin(q[0])
+
+    system, pid = LagrangianSystem(L, 2), make_pid([50.0, 20.0], [10.0, 5.0], [5.0, 2.0], dt=1e-3)
+    q0s = jnp.linspace(-0.2, 0.2, 14).reshape(7, 2)  # 7 does not divide over 4 devices
+    args = (system, pid, Step(jnp.array([0.5, -0.3])), q0s)
+    sharded = batch_rollout(*args, steps=50)
+    single = batch_rollout(*args, steps=50, devices=jax.devices()[:1])
+    assert sharded.q.shape == (7, 51, 2), sharded.q.shape
+    np.testing.assert_allclose(sharded.q, single.q, rtol=1e-13, atol=1e-13)
+    print("ok", len(sharded.q.sharding.device_set))
+    """
+)
+
+
+def test_batch_shards_over_several_host_devices():
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4")
+    result = subprocess.run(
+        [sys.executable, "-c", SHARDED], env=env, capture_output=True, text=True, timeout=300
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "ok 4" in result.stdout.splitlines(), result.stdout  # the result spans 4 devices
+
+
+def test_errors(arm, pid, ref):
+    q0 = jnp.zeros(2)
+    with pytest.raises(
+        ValueError, match=r"cycle time dt=0.001 differs from the rollout's dt=0.002"
+    ):
+        rollout(arm, pid, ref, q0, steps=10, dt=2e-3)
+    with pytest.raises(ValueError, match="steps must be a positive int"):
+        rollout(arm, pid, ref, q0, steps=0)
+    with pytest.raises(ValueError, match=r"integrator must be one of \('euler', 'rk4'\)"):
+        rollout(arm, pid, ref, q0, steps=10, integrator="leapfrog")
+    with pytest.raises(ValueError, match=r"q0 must have shape \(2,\) for this 2-DoF system"):
+        rollout(arm, pid, ref, jnp.zeros(3), steps=10)
+    with pytest.raises(ValueError, match="batch with batch_rollout or jax.vmap"):
+        rollout(arm, pid, ref, jnp.zeros((4, 2)), steps=10)
+    with pytest.raises(ValueError, match="checkpoint must be None or a positive int"):
+        rollout(arm, pid, ref, q0, steps=10, checkpoint=0)
+    with pytest.raises(ValueError, match="controller must have init"):
+        rollout(arm, lambda *a: None, ref, q0, steps=10, dt=DT)
+    with pytest.raises(ValueError, match="batched must name some of"):
+        batch_rollout(arm, pid, ref, jnp.zeros((3, 2)), steps=10, batched=("gains",))
+    with pytest.raises(ValueError, match="batched arguments disagree on the batch size"):
+        batch_rollout(
+            arm, pid, ref, jnp.zeros((3, 2)), jnp.zeros((4, 2)), steps=10, batched=("q0", "qd0")
+        )
