@@ -6,7 +6,8 @@ finite differences) is made in double precision with explicit tolerances.
 
 import os
 
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")  # MJX on CPU, see MJX-NOTES
+# MJX on CPU is 10-100x slower on chains of 5+ bodies without this (MJX-NOTES.md).
+os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
 os.environ.setdefault("MPLBACKEND", "Agg")
 
 import jax  # noqa: E402

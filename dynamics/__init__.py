@@ -22,7 +22,6 @@ from lagrax.dynamics.lagrangian import (
     gravity,
     inverse_dynamics,
     kinetic_energy,
-    lagrangian,
     mass_matrix,
     potential_energy,
 )
@@ -56,7 +55,6 @@ __all__ = [
     "gravity",
     "inverse_dynamics",
     "kinetic_energy",
-    "lagrangian",
     "lie",
     "link_poses",
     "make_chain",

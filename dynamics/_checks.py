@@ -1,5 +1,9 @@
 """Trace-time input checks shared by kinematics and dynamics (plain Python: free under jit)."""
 
+import functools
+from collections.abc import Callable
+
+import jax
 import jax.numpy as jnp
 
 
@@ -7,7 +11,8 @@ def vector(system, x, name: str):
     """`x` as an (n,) floating array for a system of n degrees of freedom, or a ValueError.
 
     Integer input (a list like [0, 0]) is promoted to the default float dtype; floating input
-    keeps its dtype (float32 stays float32, nothing is silently downcast).
+    keeps its dtype, promoted to the system's when the system is wider (a float64 chain driven
+    by float32 states computes, and differentiates, in float64: nothing is silently downcast).
     """
     x = jnp.asarray(x)
     n = system.n_dof
@@ -18,4 +23,28 @@ def vector(system, x, name: str):
         if not (jnp.issubdtype(x.dtype, jnp.integer) or x.dtype == bool):
             raise ValueError(f"{name} must be a real floating array, got dtype {x.dtype}")
         x = x.astype(jnp.result_type(float))
+    system_dtype = getattr(system, "dtype", None)  # a Chain's; a LagrangianSystem has none
+    if system_dtype is not None:
+        x = x.astype(jnp.result_type(x.dtype, system_dtype))
     return x
+
+
+def entry_point(check_system: Callable[[object], None], **jit_kwargs):
+    """Decorator for a public `f(system, ...)`: jit it, and check the system in plain Python
+    first, so a wrong first argument gets lagrax's message rather than one from inside jit.
+
+    The jitted function is compiled once per system structure (joint types, n) and dtype and
+    the compilation is shared by every later call, from notebooks and tests alike.
+    """
+
+    def decorate(fn):
+        jitted = jax.jit(fn, **jit_kwargs)
+
+        @functools.wraps(fn)
+        def wrapper(system, *args, **kwargs):
+            check_system(system)
+            return jitted(system, *args, **kwargs)
+
+        return wrapper
+
+    return decorate

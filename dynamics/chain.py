@@ -27,7 +27,6 @@ from collections.abc import Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
-
 from lagrax.dynamics import _checks, lie
 
 __all__ = [
@@ -117,7 +116,9 @@ def _validate(chain: Chain) -> None:
     for field, shape in expected.items():
         value = getattr(chain, field)
         if value.shape != shape:
-            raise ValueError(f"Chain.{field} must have shape {shape} for {n} joints, got {value.shape}")
+            raise ValueError(
+                f"Chain.{field} must have shape {shape} for {n} joints, got {value.shape}"
+            )
         if not jnp.issubdtype(value.dtype, jnp.floating):
             raise ValueError(f"Chain.{field} must be a floating array, got dtype {value.dtype}")
     if len(chain.names) != n:
@@ -207,7 +208,9 @@ def make_chain(
     arrays = [jnp.asarray(x, dtype=dtype) for x in (screw, home, mass, com, inertia, gravity)]
     n = arrays[2].shape[0] if arrays[2].ndim == 1 else -1
     if n < 1:
-        raise ValueError(f"mass must be a vector with one entry per link, got shape {arrays[2].shape}")
+        raise ValueError(
+            f"mass must be a vector with one entry per link, got shape {arrays[2].shape}"
+        )
     joint_types = tuple(joint_types) if joint_types is not None else (REVOLUTE,) * n
     names = tuple(names) if names is not None else tuple(f"link{i + 1}" for i in range(n))
     chain = Chain(*arrays, joint_types=joint_types, names=names)
@@ -222,7 +225,8 @@ def planar_two_link(m1=1.0, m2=1.0, l1=1.0, l2=1.0, g=9.81, *, dtype=None) -> Ch
     measured from the x axis, q2 relative to link 1; gravity g along -y, so $P = m g y$. Its
     closed form (Modern Robotics eq. 8.9), with $c_2 = \\cos q_2$:
 
-    $M = \\begin{bmatrix} m_1 l_1^2 + m_2 (l_1^2 + 2 l_1 l_2 c_2 + l_2^2) & m_2 (l_1 l_2 c_2 + l_2^2)
+    $M = \\begin{bmatrix} m_1 l_1^2 + m_2 (l_1^2 + 2 l_1 l_2 c_2 + l_2^2)
+    & m_2 (l_1 l_2 c_2 + l_2^2)
     \\\\ m_2 (l_1 l_2 c_2 + l_2^2) & m_2 l_2^2 \\end{bmatrix}$,
     $G = \\begin{bmatrix} (m_1 + m_2) g l_1 \\cos q_1 + m_2 g l_2 \\cos(q_1 + q_2) \\\\
     m_2 g l_2 \\cos(q_1 + q_2) \\end{bmatrix}$.
@@ -232,11 +236,11 @@ def planar_two_link(m1=1.0, m2=1.0, l1=1.0, l2=1.0, g=9.81, *, dtype=None) -> Ch
     Example:
         >>> from lagrax.dynamics import mass_matrix, gravity
         >>> arm = planar_two_link()
-        >>> mass_matrix(arm, jnp.zeros(2))  # [[m1 + 4 m2, 2 m2], [2 m2, m2]] at c2 = 1
-        Array([[5., 2.],
-               [2., 1.]], dtype=float32)
-        >>> gravity(arm, jnp.zeros(2))  # [(m1 + 2 m2) g, m2 g]
-        Array([29.43,  9.81], dtype=float32)
+        >>> print(mass_matrix(arm, jnp.zeros(2)))  # [[m1 + 4 m2, 2 m2], [2 m2, m2]] at c2 = 1
+        [[5. 2.]
+         [2. 1.]]
+        >>> print(gravity(arm, jnp.zeros(2)).round(4))  # [(m1 + 2 m2) g, m2 g]
+        [29.43  9.81]
     """
     dtype = _default_dtype(dtype)
     m1, m2, l1, l2, g = (jnp.asarray(x, dtype=dtype) for x in (m1, m2, l1, l2, g))
@@ -249,7 +253,10 @@ def planar_two_link(m1=1.0, m2=1.0, l1=1.0, l2=1.0, g=9.81, *, dtype=None) -> Ch
     )
     eye = jnp.eye(3, dtype=dtype)
     home = jnp.stack(
-        [lie.make_pose(eye, jnp.stack([l1, zero, zero])), lie.make_pose(eye, jnp.stack([l1 + l2, zero, zero]))]
+        [
+            lie.make_pose(eye, jnp.stack([l1, zero, zero])),
+            lie.make_pose(eye, jnp.stack([l1 + l2, zero, zero])),
+        ]
     )
     return make_chain(
         screw,
@@ -325,64 +332,88 @@ def random_chain(
     )
 
 
-def _joint_transform(joint_type: str, S, q):
-    """$e^{[S] q}$ as (R, p) for a unit screw axis: Rodrigues without division (the angle is q
-    itself), so it is exact and smooth at q = 0 with no special case."""
-    v, w = S[:3], S[3:]
-    if joint_type == PRISMATIC:
-        return jnp.eye(3, dtype=S.dtype), v * q
-    W = lie.hat(w)
-    W2 = W @ W
+def _joint_transforms(chain: Chain, q):
+    """$e^{[S_i] q_i}$ for every joint at once, as R (n, 3, 3) and p (n, 3).
+
+    Rodrigues' formula for a unit screw, with the angle q itself (no division, so exact and
+    smooth at q = 0): $R = I + \sin q\,[\omega] + (1 - \cos q)[\omega]^2$,
+    $p = (I q + (1 - \cos q)[\omega] + (q - \sin q)[\omega]^2)\, v$. A prismatic joint has
+    $\omega = 0$, where the same formula gives $R = I$, $p = v q$: one expression serves both
+    joint types, so the chain needs no per-joint branch.
+    """
+    v, w = chain.screw[:, :3], chain.screw[:, 3:]
+    W = jax.vmap(lie.hat)(w)
+    Wv = jnp.einsum("nij,nj->ni", W, v)
     s, c = jnp.sin(q), jnp.cos(q)
-    R = jnp.eye(3, dtype=S.dtype) + s * W + (1.0 - c) * W2
-    p = q * v + (1.0 - c) * (W @ v) + (q - s) * (W2 @ v)
+    eye = jnp.eye(3, dtype=W.dtype)
+    R = eye + s[:, None, None] * W + (1.0 - c)[:, None, None] * (W @ W)
+    p = (
+        q[:, None] * v
+        + (1.0 - c)[:, None] * Wv
+        + (q - s)[:, None] * jnp.einsum("nij,nj->ni", W, Wv)
+    )
     return R, p
 
 
-def _forward_pass(chain: Chain, q, qd=None):
-    """One sweep down the chain: every link's pose, space Jacobian column and space twist.
+def _forward_pass(chain: Chain, q):
+    """One sweep down the chain: link poses and space Jacobian columns.
+
+    Only the product $P_i = P_{i-1} e^{[S_i] q_i}$ is sequential (a short unrolled loop of
+    3x3 products); everything else is vectorised over the links, which keeps the compiled graph
+    small (compile time grows with it, and second derivatives multiply it).
 
     Returns:
-        A list over links of (R, p, J, V): link frame rotation (3, 3) and origin (3,) in the
-        space frame, the space Jacobian column of its joint (6,), and its space twist (6,)
-        (None when qd is None).
+        R (n, 3, 3) and p (n, 3): link frame rotations and origins in the space frame;
+        J (n, 6): column i of the space Jacobian, $\mathrm{Ad}_{P_{i-1}} S_i$.
     """
-    dtype = jnp.result_type(chain.screw, q)
-    R, p = jnp.eye(3, dtype=dtype), jnp.zeros(3, dtype=dtype)
-    V = None if qd is None else jnp.zeros(6, dtype=jnp.result_type(dtype, qd))
-    links = []
-    for i, joint_type in enumerate(chain.joint_types):
-        S = chain.screw[i]
-        J = lie.transform_twist(lie.make_pose(R, p), S)  # Ad_{P_{i-1}} S_i
-        if qd is not None:
-            V = V + J * qd[i]
-        Rj, pj = _joint_transform(joint_type, S, q[i])
-        p = p + R @ pj
-        R = R @ Rj
-        M = chain.home[i]
-        links.append((R @ M[:3, :3], p + R @ M[:3, 3], J, V))
-    return links
+    Rj, pj = _joint_transforms(chain, q)
+    R, p = jnp.eye(3, dtype=Rj.dtype), jnp.zeros(3, dtype=pj.dtype)
+    R_prev, p_prev = [], []
+    for i in range(chain.n_dof):
+        R_prev.append(R)
+        p_prev.append(p)
+        p = p + R @ pj[i]
+        R = R @ Rj[i]
+    R_prev, p_prev = jnp.stack(R_prev), jnp.stack(p_prev)
+    w = jnp.einsum("nij,nj->ni", R_prev, chain.screw[:, 3:])
+    v = jnp.einsum("nij,nj->ni", R_prev, chain.screw[:, :3]) + jnp.cross(p_prev, w)
+    R_joint = R_prev @ Rj
+    p_joint = p_prev + jnp.einsum("nij,nj->ni", R_prev, pj)
+    R_link = R_joint @ chain.home[:, :3, :3]
+    p_link = p_joint + jnp.einsum("nij,nj->ni", R_joint, chain.home[:, :3, 3])
+    return R_link, p_link, jnp.concatenate([v, w], axis=1)
+
+
+def _com_positions(chain: Chain, R, p):
+    return p + jnp.einsum("nij,nj->ni", R, chain.com)
 
 
 def kinetic_energy(chain: Chain, q, qd):
-    """$K = \\sum_i \\tfrac12 m_i |v_{c,i}|^2 + \\tfrac12 \\omega_{b,i}^T I_i \\omega_{b,i}$, with
-    $v_{c,i} = v_i + \\omega_i \\times p_{c,i}$ from link i's space twist $(v_i, \\omega_i)$."""
-    K = 0.0
-    for i, (R, p, _, V) in enumerate(_forward_pass(chain, q, qd)):
-        v, w = V[:3], V[3:]
-        p_c = p + R @ chain.com[i]
-        v_c = v + jnp.cross(w, p_c)
-        w_b = R.T @ w
-        K = K + 0.5 * chain.mass[i] * jnp.dot(v_c, v_c) + 0.5 * w_b @ chain.inertia[i] @ w_b
-    return K
+    """$K = \sum_i \tfrac12 m_i |v_{c,i}|^2 + \tfrac12 \omega_{b,i}^T I_i \omega_{b,i}$, with
+    $v_{c,i} = v_i + \omega_i \times p_{c,i}$ from link i's space twist
+    $(v_i, \omega_i) = \sum_{j \le i} J_{s,j} \dot q_j$."""
+    R, p, J = _forward_pass(chain, q)
+    V = jnp.cumsum(J * qd[:, None], axis=0)  # space twists of the links
+    v, w = V[:, :3], V[:, 3:]
+    v_c = v + jnp.cross(w, _com_positions(chain, R, p))
+    w_b = jnp.einsum("nji,nj->ni", R, w)  # R^T w
+    rotational = jnp.einsum("ni,nij,nj->n", w_b, chain.inertia, w_b)
+    return 0.5 * jnp.sum(chain.mass * jnp.sum(v_c * v_c, axis=1) + rotational)
 
 
 def potential_energy(chain: Chain, q):
-    """$P = -\\sum_i m_i\\, g \\cdot p_{c,i}(q)$ (the lecture's $m g y$ for gravity along -y)."""
-    P = 0.0
-    for i, (R, p, _, _) in enumerate(_forward_pass(chain, q)):
-        P = P - chain.mass[i] * jnp.dot(chain.gravity, p + R @ chain.com[i])
-    return P
+    """$P = -\sum_i m_i\, g \cdot p_{c,i}(q)$ (the lecture's $m g y$ for gravity along -y)."""
+    R, p, _ = _forward_pass(chain, q)
+    return -jnp.sum(chain.mass * (_com_positions(chain, R, p) @ chain.gravity))
+
+
+def _check_chain(chain) -> None:
+    if not isinstance(chain, Chain):
+        raise ValueError(f"expected a lagrax.dynamics.Chain, got {type(chain).__name__}")
+
+
+_public = _checks.entry_point(_check_chain)
+_public_link = _checks.entry_point(_check_chain, static_argnames="link")
 
 
 def _link_index(chain: Chain, link: int) -> int:
@@ -392,11 +423,14 @@ def _link_index(chain: Chain, link: int) -> int:
     return link % n
 
 
+@_public
 def link_poses(chain: Chain, q) -> jax.Array:
     """Poses $T_i(q)$ of all link frames in the space frame, shape (n, 4, 4)."""
-    return jnp.stack([lie.make_pose(R, p) for R, p, _, _ in _forward_pass(chain, q)])
+    R, p, _ = _forward_pass(chain, _checks.vector(chain, q, "q"))
+    return jax.vmap(lie.make_pose)(R, p)
 
 
+@_public_link
 def forward_kinematics(chain: Chain, q, link: int = -1) -> jax.Array:
     """Pose of a link frame: $T(q) = e^{[S_1]q_1} \\cdots e^{[S_k]q_k} M_k$, shape (4, 4).
 
@@ -407,14 +441,17 @@ def forward_kinematics(chain: Chain, q, link: int = -1) -> jax.Array:
 
     Example:
         >>> arm = planar_two_link(l1=1.0, l2=0.5)
-        >>> forward_kinematics(arm, jnp.array([jnp.pi / 2, -jnp.pi / 2]))[:3, 3].round(6)
-        Array([0.5, 1. , 0. ], dtype=float32)
+        >>> T = forward_kinematics(arm, jnp.array([jnp.pi / 2, -jnp.pi / 2]))
+        >>> print(T[:3, 3].round(4) + 0.0)  # the tip at (l2, l1)
+        [0.5 1.  0. ]
     """
     q = _checks.vector(chain, q, "q")
-    R, p, _, _ = _forward_pass(chain, q)[_link_index(chain, link)]
-    return lie.make_pose(R, p)
+    k = _link_index(chain, link)
+    R, p, _ = _forward_pass(chain, q)
+    return lie.make_pose(R[k], p[k])
 
 
+@_public_link
 def space_jacobian(chain: Chain, q, link: int = -1) -> jax.Array:
     """Space Jacobian of a link, shape (6, n): $\\mathcal{V}_s = J_s(q) \\dot q$.
 
@@ -423,15 +460,16 @@ def space_jacobian(chain: Chain, q, link: int = -1) -> jax.Array:
 
     Example:
         >>> arm = planar_two_link()
-        >>> space_jacobian(arm, jnp.zeros(2))[:, 1]  # second joint at (1, 0, 0), about z
-        Array([ 0., -1.,  0.,  0.,  0.,  1.], dtype=float32)
+        >>> print(space_jacobian(arm, jnp.zeros(2))[:, 1])  # second joint at (1, 0, 0), about z
+        [ 0. -1.  0.  0.  0.  1.]
     """
     q = _checks.vector(chain, q, "q")
     k = _link_index(chain, link)
-    columns = [J if j <= k else jnp.zeros_like(J) for j, (_, _, J, _) in enumerate(_forward_pass(chain, q))]
-    return jnp.stack(columns, axis=1)
+    _, _, J = _forward_pass(chain, q)
+    return jnp.where(jnp.arange(chain.n_dof)[:, None] <= k, J, 0.0).T
 
 
+@_public_link
 def body_jacobian(chain: Chain, q, link: int = -1) -> jax.Array:
     """Body Jacobian of a link, shape (6, n): $J_b = \\mathrm{Ad}_{T^{-1}} J_s$, the twist
     expressed in the link's own frame."""

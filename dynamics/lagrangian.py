@@ -9,11 +9,14 @@ give the lecture's $\\tau = M(q) \\ddot q + C(q, \\dot q) \\dot q + G(q)$ with
 - $h = C \\dot q + G = (\\partial_q \\partial_{\\dot q} L)\\, \\dot q - \\partial L / \\partial q$:
   one Jacobian-vector product of $\\partial L / \\partial \\dot q$, no C needed,
 - $C_{ij} = \\sum_k \\Gamma_{ijk} \\dot q_k$ with the Christoffel symbols
-  $\\Gamma_{ijk} = \\tfrac12 (\\partial_k M_{ij} + \\partial_j M_{ik} - \\partial_i M_{jk})$, so that
+  $\\Gamma_{ijk} = \\tfrac12 (\\partial_k M_{ij} + \\partial_j M_{ik}
+  - \\partial_i M_{jk})$, so that
   $\\dot M - 2C$ is skew-symmetric.
 
 Every function works for a `Chain` and a `LagrangianSystem`, takes one state (batch with
-`jax.vmap`) and is differentiable in the state and in the system's parameters.
+`jax.vmap`) and is differentiable in the state and in the system's parameters. The public
+functions are jitted (compiled once per system structure and dtype), so plain calls from a
+notebook are fast too; shape checks run at trace time and raise before anything is compiled.
 """
 
 import dataclasses
@@ -23,12 +26,10 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
-
 from lagrax.dynamics import _checks, chain
 
 __all__ = [
     "LagrangianSystem",
-    "lagrangian",
     "kinetic_energy",
     "potential_energy",
     "mass_matrix",
@@ -63,8 +64,8 @@ class LagrangianSystem:
         >>> def L(q, qd):  # a pendulum of mass 2 kg and length 0.5 m
         ...     return 0.5 * 2.0 * 0.5**2 * qd[0] ** 2 + 2.0 * 9.81 * 0.5 * jnp.cos(q[0])
         >>> pendulum = LagrangianSystem(L, 1)
-        >>> mass_matrix(pendulum, jnp.zeros(1))
-        Array([[0.5]], dtype=float32)
+        >>> print(mass_matrix(pendulum, jnp.zeros(1)))  # m l^2
+        [[0.5]]
     """
 
     lagrangian: Callable[..., jax.Array]
@@ -82,7 +83,9 @@ def _check_system(system):
         return
     if isinstance(system, LagrangianSystem):
         if not callable(system.lagrangian):
-            raise ValueError(f"LagrangianSystem.lagrangian must be callable, got {system.lagrangian!r}")
+            raise ValueError(
+                f"LagrangianSystem.lagrangian must be callable, got {system.lagrangian!r}"
+            )
         if not isinstance(system.n_dof, int) or system.n_dof < 1:
             raise ValueError(f"LagrangianSystem.n_dof must be a positive int, got {system.n_dof!r}")
         return
@@ -91,8 +94,10 @@ def _check_system(system):
     )
 
 
+_public = _checks.entry_point(_check_system)
+
+
 def _state(system, q, qd=None):
-    _check_system(system)
     q = _checks.vector(system, q, "q")
     return q if qd is None else (q, _checks.vector(system, qd, "qd"))
 
@@ -106,12 +111,7 @@ def _lagrangian(system, q, qd):
     return L
 
 
-def lagrangian(system, q, qd) -> jax.Array:
-    """$L(q, \\dot q) = K - P$, a scalar. q, qd: (n,)."""
-    q, qd = _state(system, q, qd)
-    return _lagrangian(system, q, qd)
-
-
+@_public
 def kinetic_energy(system, q, qd) -> jax.Array:
     """Kinetic energy $K(q, \\dot q) = \\tfrac12 \\dot q^T M(q) \\dot q$, a scalar (J)."""
     q, qd = _state(system, q, qd)
@@ -126,6 +126,7 @@ def _potential(system, q):
     return -_lagrangian(system, q, jnp.zeros_like(q))
 
 
+@_public
 def potential_energy(system, q) -> jax.Array:
     """Potential energy $P(q)$, a scalar (J); for a chain $-\\sum_i m_i g \\cdot p_{c,i}$."""
     return _potential(system, _state(system, q))
@@ -145,27 +146,30 @@ def _mass_matrix_at(system, q, qd):
     return jax.jacfwd(dL_dqd)(qd)
 
 
+@_public
 def mass_matrix(system, q) -> jax.Array:
     """Mass matrix $M(q) = \\partial^2 L / \\partial \\dot q^2$, shape (n, n), symmetric positive
     definite (kg m^2 for revolute joints).
 
     Example:
         >>> from lagrax.dynamics import planar_two_link
-        >>> mass_matrix(planar_two_link(), jnp.array([0.0, jnp.pi / 2])).round(6)
-        Array([[3., 1.],
-               [1., 1.]], dtype=float32)
+        >>> print(mass_matrix(planar_two_link(), jnp.array([0.0, jnp.pi / 2])).round(4))
+        [[3. 1.]
+         [1. 1.]]
     """
     q = _state(system, q)
     return _mass_matrix_at(system, q, jnp.zeros_like(q))
 
 
+@_public
 def gravity(system, q) -> jax.Array:
     """Gravity vector $G(q) = \\partial P / \\partial q$, shape (n,) (N m or N).
 
     Example:
         >>> from lagrax.dynamics import planar_two_link
-        >>> gravity(planar_two_link(m1=1.0, m2=2.0), jnp.zeros(2))  # [(m1 + m2) g l1 + m2 g l2, m2 g l2]
-        Array([49.05, 19.62], dtype=float32)
+        >>> arm = planar_two_link(m1=1.0, m2=2.0)
+        >>> print(gravity(arm, jnp.zeros(2)).round(4))  # [(m1 + m2) g l1 + m2 g l2, m2 g l2]
+        [49.05 19.62]
     """
     q = _state(system, q)
     return jax.grad(functools.partial(_potential, system))(q)
@@ -179,19 +183,22 @@ def _bias(system, q, qd):
     return d_dt_dL_dqd - dL_dq
 
 
+@_public
 def bias(system, q, qd) -> jax.Array:
     """Bias force $h(q, \\dot q) = C(q, \\dot q) \\dot q + G(q)$, shape (n,), without forming C:
     $h = (\\partial_q \\partial_{\\dot q} L)\\, \\dot q - \\partial_q L$ is one JVP.
 
     Example:
         >>> from lagrax.dynamics import planar_two_link
-        >>> bias(planar_two_link(g=0.0), jnp.array([0.0, jnp.pi / 2]), jnp.array([1.0, 0.0]))
-        Array([0., 1.], dtype=float32)
+        >>> arm = planar_two_link(g=0.0)  # h = C qd = m2 l1 l2 s2 [-(2 qd1 qd2 + qd2^2), qd1^2]
+        >>> print(bias(arm, jnp.array([0.0, jnp.pi / 2]), jnp.array([1.0, 0.0])).round(4) + 0.0)
+        [0. 1.]
     """
     q, qd = _state(system, q, qd)
     return _bias(system, q, qd)
 
 
+@_public
 def coriolis_matrix(system, q, qd) -> jax.Array:
     """Coriolis matrix by the Christoffel symbols of M, shape (n, n).
 
@@ -200,13 +207,16 @@ def coriolis_matrix(system, q, qd) -> jax.Array:
 
     Example:
         >>> from lagrax.dynamics import planar_two_link
-        >>> C = coriolis_matrix(planar_two_link(), jnp.array([0.0, jnp.pi / 2]), jnp.array([1.0, 0.0]))
-        >>> C.round(6)  # m2 l1 l2 s2 [[-qd2, -(qd1 + qd2)], [qd1, 0]]
-        Array([[-0., -1.],
-               [ 1.,  0.]], dtype=float32)
+        >>> q, qd = jnp.array([0.0, jnp.pi / 2]), jnp.array([1.0, 1.0])
+        >>> C = coriolis_matrix(planar_two_link(), q, qd)
+        >>> print(C.round(4) + 0.0)  # m2 l1 l2 s2 [[-qd2, -(qd1 + qd2)], [qd1, 0]]
+        [[-1. -2.]
+         [ 1.  0.]]
     """
     q, qd = _state(system, q, qd)
-    dM = jax.jacfwd(lambda q: _mass_matrix_at(system, q, jnp.zeros_like(q)))(q)  # [i, j, k] = d_k M_ij
+    dM = jax.jacfwd(lambda q: _mass_matrix_at(system, q, jnp.zeros_like(q)))(
+        q
+    )  # [i, j, k] = d_k M_ij
     return 0.5 * (
         jnp.einsum("ijk,k->ij", dM, qd)
         + jnp.einsum("ikj,k->ij", dM, qd)
@@ -252,6 +262,7 @@ def _mass_matrix_and_bias(system, q, qd):
     return d_dL_dqd[1:], d_dL_dqd[0] - dL_dq
 
 
+@_public
 def forward_dynamics(system, q, qd, tau) -> jax.Array:
     """Forward dynamics $\\ddot q = M^{-1} (\\tau - h)$ by a Cholesky solve, shape (n,).
 
@@ -261,8 +272,9 @@ def forward_dynamics(system, q, qd, tau) -> jax.Array:
 
     Example:
         >>> from lagrax.dynamics import planar_two_link
-        >>> forward_dynamics(planar_two_link(), jnp.zeros(2), jnp.zeros(2), jnp.array([29.43, 9.81]))
-        Array([0., 0.], dtype=float32)
+        >>> arm, q, qd = planar_two_link(), jnp.zeros(2), jnp.zeros(2)
+        >>> print(forward_dynamics(arm, q, qd, jnp.array([29.43, 9.81])).round(4) + 0.0)  # tau = G
+        [0. 0.]
     """
     q, qd = _state(system, q, qd)
     tau = _checks.vector(system, tau, "tau")
@@ -270,14 +282,16 @@ def forward_dynamics(system, q, qd, tau) -> jax.Array:
     return cholesky_solve(M, tau - h)
 
 
+@_public
 def inverse_dynamics(system, q, qd, qdd) -> jax.Array:
     """Inverse dynamics $\\tau = M \\ddot q + h$, shape (n,), as one JVP:
     $\\tau = \\frac{d}{dt} \\partial_{\\dot q} L - \\partial_q L$ along $(\\dot q, \\ddot q)$.
 
     Example:
         >>> from lagrax.dynamics import planar_two_link
-        >>> inverse_dynamics(planar_two_link(), jnp.zeros(2), jnp.zeros(2), jnp.array([1.0, 0.0]))
-        Array([34.43, 11.81], dtype=float32)
+        >>> arm, q, qd = planar_two_link(), jnp.zeros(2), jnp.zeros(2)
+        >>> print(inverse_dynamics(arm, q, qd, jnp.array([1.0, 0.0])).round(4))  # M[:, 0] + G
+        [34.43 11.81]
     """
     q, qd = _state(system, q, qd)
     qdd = _checks.vector(system, qdd, "qdd")

@@ -33,9 +33,7 @@ _SMALL = 1e-8  # below this squared angle the Taylor series are exact to round-o
 
 def _hat3(w):
     zero = jnp.zeros_like(w[0])
-    return jnp.array(
-        [[zero, -w[2], w[1]], [w[2], zero, -w[0]], [-w[1], w[0], zero]], dtype=w.dtype
-    )
+    return jnp.array([[zero, -w[2], w[1]], [w[2], zero, -w[0]], [-w[1], w[0], zero]], dtype=w.dtype)
 
 
 def hat(x):
@@ -51,8 +49,10 @@ def hat(x):
         (3, 3) skew-symmetric matrix, or (4, 4) se(3) matrix.
 
     Example:
-        >>> hat(jnp.array([1.0, 2.0, 3.0]))[0]
-        Array([ 0., -3.,  2.], dtype=float32)
+        >>> print(hat(jnp.array([1.0, 2.0, 3.0])))
+        [[ 0. -3.  2.]
+         [ 3.  0. -1.]
+         [-2.  1.  0.]]
     """
     x = jnp.asarray(x)
     if x.shape == (3,):
@@ -102,9 +102,10 @@ def exp(x):
         (3, 3) rotation or (4, 4) homogeneous transform.
 
     Example:
-        >>> T = exp(jnp.array([0.0, -1.0, 0.0, 0.0, 0.0, jnp.pi / 2]))  # about z through x=1
-        >>> T[:3, 3].round(6)
-        Array([1., -1., 0.], dtype=float32)
+        >>> S = jnp.array([0.0, -1.0, 0.0, 0.0, 0.0, 1.0])  # about z through (1, 0, 0)
+        >>> T = exp(S * jnp.pi / 2)
+        >>> print(T[:3, 3].round(4) + 0.0)  # the origin swung a quarter turn about the axis
+        [ 1. -1.  0.]
     """
     x = jnp.asarray(x)
     if x.shape not in ((3,), (6,)):
@@ -141,8 +142,8 @@ def adjoint(T):
 
     Example:
         >>> T = make_pose(jnp.eye(3), jnp.array([1.0, 0.0, 0.0]))
-        >>> adjoint(T) @ jnp.array([0.0, 0.0, 0.0, 0.0, 0.0, 1.0])  # spin about z at x=1
-        Array([ 0., 1.,  0.,  0.,  0.,  1.], dtype=float32)
+        >>> print(adjoint(T) @ jnp.array([0.0, 0.0, 0.0, 0.0, 0.0, 1.0]))  # spin about z at x=1
+        [ 0. -1.  0.  0.  0.  1.]
     """
     R, d = T[:3, :3], T[:3, 3]
     zero = jnp.zeros_like(R)
