@@ -42,6 +42,7 @@ Needs the `bench` extra (`pip install -e .[bench]`, PyPI `pin`) for Pinocchio.
 
 import argparse
 import functools
+import hashlib
 import json
 import os
 import platform
@@ -363,8 +364,8 @@ def _variants():
 
     from lagrax import dynamics as ld
 
-    def L(chain):
-        return lambda q, qd: ld.lagrangian(chain, q, qd)
+    def L(chain):  # L = K - P from the public energies
+        return lambda q, qd: ld.kinetic_energy(chain, q, qd) - ld.potential_energy(chain, q)
 
     def linearized(chain, q, qd):
         # M and h from one linearisation of (dL/dq, dL/dqd): what forward_dynamics does inside.
@@ -553,21 +554,22 @@ def _run_worker(mode, dtype, args):
 
 
 def _commit() -> str:
-    """The checked-out commit, marked "+ local changes" if dynamics/ differs from it."""
+    """The checked-out commit, and a hash of the local changes to dynamics/ if there are any
+    (other engineers may be editing the core while this runs)."""
     root = HERE.parent
     try:
         rev = subprocess.run(
             ["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True, text=True
         ).stdout.strip()
-        dirty = subprocess.run(
-            ["git", "status", "--porcelain", "--", "dynamics"],
-            cwd=root,
-            capture_output=True,
-            text=True,
-        ).stdout.strip()
+        diff = subprocess.run(
+            ["git", "diff", "HEAD", "--", "dynamics"], cwd=root, capture_output=True, text=True
+        ).stdout
     except OSError:
         return "unknown"
-    return (rev or "unknown") + (" + local changes in dynamics/" if dirty else "")
+    if not diff:
+        return rev or "unknown"
+    digest = hashlib.sha1(diff.encode()).hexdigest()[:8]
+    return f"{rev or 'unknown'} + local changes in dynamics/ (diff sha1 {digest})"
 
 
 def _machine():
