@@ -1,0 +1,731 @@
+"""`lagrax simulate`: run a batch of controlled arms and write trajectories, metrics and a plot.
+
+The defaults run the lecture's two-link arm under the lecture's discrete PID, 2,000 cycles of
+1 ms, semi-implicit Euler, float64, so the bare command works:
+
+    lagrax simulate
+    lagrax simulate --batch 1000 --randomize payload=0:2,mass=0.2 --reference quintic:1,-0.8:1.0
+    lagrax simulate --system arm6 --controller computed-torque-pid --integrator rk4
+
+Outputs in `--out DIR`: `trajectories.npz` (t (T+1,); q, qd (B, T+1, n) including the initial
+state; tau (B, T, n); q_ref (T+1, n), or (B, T+1, n) when each rollout has its own reference;
+diverged (B,); and the randomised parameters), `summary.json` (the full configuration and the
+tracking metrics per joint with their spread over the batch) and `tracking.png`. Bad options
+print one line and exit with status 2.
+
+Precision: float64 turns on `jax_enable_x64` for the process (the command line's own); float32
+builds every array as float32 explicitly.
+"""
+
+import argparse
+import json
+import math
+import pathlib
+import sys
+import time
+
+import numpy as np
+
+_CONTROLLERS = ("pid", "pd-gravity", "computed-torque", "computed-torque-pid")
+_RANDOMIZE_KEYS = ("payload", "mass", "q0", "gains")
+_OMEGA = 8.0  # default closed-loop bandwidth (rad/s) behind the default gains
+
+
+class UsageError(ValueError):
+    """A bad option: reported as one line with exit status 2."""
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options of `lagrax simulate`."""
+    parser.formatter_class = argparse.RawDescriptionHelpFormatter
+    parser.epilog = _EPILOG
+    g = parser.add_argument_group("plant")
+    g.add_argument(
+        "--system",
+        default="two-link",
+        help="two-link (the lecture's arm), a shipped model (two_link, planar_3link, arm6) or an "
+        "MJCF/URDF path (default: two-link)",
+    )
+    g.add_argument("--q0", help="initial position, comma list (one value or n; default 0)")
+    g = parser.add_argument_group("controller")
+    g.add_argument("--controller", choices=_CONTROLLERS, default="pid", help="(default: pid)")
+    for name, unit in (("kp", "N m/rad"), ("ki", "N m/(rad s)"), ("kd", "N m s/rad")):
+        g.add_argument(
+            f"--{name}",
+            help=f"{name} per joint, comma list, {unit} (default: from diag M(q0), a triple pole "
+            f"at {_OMEGA:g} rad/s)",
+        )
+    g.add_argument("--torque-limit", help="torque limit per joint, comma list, N m (default none)")
+    g.add_argument("--limit", choices=("clip", "tanh"), default="clip", help="limit shape")
+    g.add_argument(
+        "--anti-windup",
+        choices=("none", "conditional", "back-calculation"),
+        default="none",
+        help="anti-windup (needs --torque-limit; default none: the lecture's law)",
+    )
+    g.add_argument("--derivative-filter", type=float, help="derivative filter time constant, s")
+    g.add_argument(
+        "--velocity",
+        choices=("finite-difference", "measured"),
+        default="finite-difference",
+        help="velocity for the D term (default: the lecture's finite difference)",
+    )
+    g.add_argument("--noise", type=float, help="position sensor noise, standard deviation, rad")
+    g.add_argument("--delay", type=int, help="measurement delay, whole cycles")
+    g = parser.add_argument_group("reference")
+    g.add_argument(
+        "--reference",
+        help="step:Q | cubic:Q[:T] | quintic:Q[:T] | minjerk:Q[:T] | sine:A[:F[:C]] | file:PATH "
+        "(default: step:0.5,-0.3 for the two-link arm, q0 + 0.2 rad otherwise)",
+    )
+    g = parser.add_argument_group("batch")
+    g.add_argument("--batch", type=int, default=1, help="number of rollouts B (default 1)")
+    g.add_argument(
+        "--randomize",
+        action="append",
+        default=[],
+        metavar="KEY=SPEC",
+        help="payload=LO:HI (kg at the tip), mass=F (link masses x U(1-F, 1+F)), q0=D "
+        "(+- D rad), gains=F (x U(1-F, 1+F)); comma-separate or repeat",
+    )
+    g.add_argument("--seed", type=int, default=0, help="seed of the randomisation and noise")
+    g = parser.add_argument_group("simulation")
+    g.add_argument("--steps", type=int, default=2000, help="control cycles T (default 2000)")
+    g.add_argument("--dt", type=float, default=1e-3, help="control cycle, s (default 0.001)")
+    g.add_argument("--substeps", type=int, default=1, help="physics steps per cycle (default 1)")
+    g.add_argument(
+        "--integrator", choices=("euler", "rk4"), default="euler", help="(default euler)"
+    )
+    g.add_argument("--precision", choices=("float32", "float64"), default="float64")
+    g = parser.add_argument_group("output")
+    g.add_argument("--out", default="runs/simulate", help="output folder (default runs/simulate)")
+    g.add_argument("--no-plot", action="store_true", help="skip tracking.png")
+    g.add_argument("--quiet", action="store_true", help="no progress bar or table")
+
+
+_EPILOG = """\
+examples:
+  lagrax simulate --steps 500
+  lagrax simulate --batch 1000 --randomize payload=0:2,mass=0.2 --out runs/payload
+  lagrax simulate --reference quintic:1.0,-0.8:1.0 --controller computed-torque-pid
+  lagrax simulate --system arm6 --integrator rk4 --precision float32
+"""
+
+
+# --------------------------------------------------------------------------------------------
+# Option parsing (plain Python; every error is a UsageError with the option's name)
+# --------------------------------------------------------------------------------------------
+
+
+def _floats(text: str, option: str) -> list[float]:
+    try:
+        values = [float(x) for x in text.split(",")]
+    except ValueError:
+        raise UsageError(
+            f"{option}: expected a comma-separated list of numbers, got {text!r}"
+        ) from None
+    if not all(math.isfinite(v) for v in values):
+        raise UsageError(f"{option}: values must be finite, got {text!r}")
+    return values
+
+
+def _per_joint(text: str | None, option: str, n: int, default=None) -> np.ndarray | None:
+    if text is None:
+        return default
+    values = _floats(text, option)
+    if len(values) == 1:
+        values = values * n
+    if len(values) != n:
+        raise UsageError(f"{option}: expected 1 or {n} values (one per joint), got {len(values)}")
+    return np.asarray(values)
+
+
+def _randomize(items: list[str]) -> dict[str, tuple[float, ...]]:
+    specs = {}
+    for item in items:
+        for part in item.split(","):
+            if not part:
+                continue
+            key, sep, value = part.partition("=")
+            if not sep or key not in _RANDOMIZE_KEYS:
+                raise UsageError(
+                    f"--randomize: expected KEY=SPEC with KEY in {', '.join(_RANDOMIZE_KEYS)}, "
+                    f"got {part!r}"
+                )
+            try:
+                numbers = tuple(float(x) for x in value.split(":"))
+            except ValueError:
+                raise UsageError(f"--randomize {key}: expected numbers, got {value!r}") from None
+            if key == "payload":
+                if len(numbers) == 1:
+                    numbers = (0.0, numbers[0])
+                if len(numbers) != 2 or not 0 <= numbers[0] <= numbers[1]:
+                    raise UsageError(
+                        f"--randomize payload=LO:HI needs 0 <= LO <= HI (kg), got {value!r}"
+                    )
+            elif key in ("mass", "gains"):
+                if len(numbers) != 1 or not 0 <= numbers[0] < 1:
+                    raise UsageError(
+                        f"--randomize {key}=F needs one fraction 0 <= F < 1 (e.g. 0.2 for +-20%), "
+                        f"got {value!r}"
+                    )
+            elif len(numbers) != 1 or numbers[0] < 0:
+                raise UsageError(f"--randomize q0=D needs one spread D >= 0 (rad), got {value!r}")
+            specs[key] = numbers
+    return specs
+
+
+def _check_scalars(args) -> None:
+    if args.batch < 1:
+        raise UsageError(f"--batch must be >= 1, got {args.batch}")
+    if args.steps < 1:
+        raise UsageError(f"--steps must be >= 1, got {args.steps}")
+    if not (math.isfinite(args.dt) and args.dt > 0):
+        raise UsageError(f"--dt must be a positive number of seconds, got {args.dt}")
+    if args.substeps < 1:
+        raise UsageError(f"--substeps must be >= 1, got {args.substeps}")
+    if args.derivative_filter is not None and not args.derivative_filter >= 0:
+        raise UsageError(f"--derivative-filter must be >= 0 s, got {args.derivative_filter}")
+    if args.noise is not None and not args.noise >= 0:
+        raise UsageError(f"--noise must be >= 0 rad, got {args.noise}")
+    if args.delay is not None and args.delay < 0:
+        raise UsageError(f"--delay must be >= 0 cycles, got {args.delay}")
+    if args.anti_windup != "none" and args.torque_limit is None:
+        raise UsageError("--anti-windup needs --torque-limit (windup only happens when saturated)")
+    if args.controller == "computed-torque":
+        given = [f"--{k}" for k in ("kp", "ki", "kd") if getattr(args, k) is not None]
+        pid_only = {
+            "--anti-windup": args.anti_windup != "none",
+            "--derivative-filter": args.derivative_filter is not None,
+            "--noise": args.noise is not None,
+            "--delay": args.delay is not None,
+            "--velocity": args.velocity != "finite-difference",
+        }
+        given += [k for k, v in pid_only.items() if v]
+        if given:
+            raise UsageError(
+                f"{', '.join(given)} do not apply to --controller computed-torque (feedforward "
+                "only); use computed-torque-pid for feedback"
+            )
+
+
+def _system(name: str, dtype):
+    from lagrax.dynamics import planar_two_link
+
+    if name in ("two-link", "lecture"):
+        return planar_two_link(dtype=dtype), "two-link"
+    from lagrax.dynamics import mjx as bridge
+
+    if name in bridge.model_names():
+        return bridge.load_model(name, dtype=dtype), name
+    path = pathlib.Path(name)
+    if path.is_file():
+        try:
+            return bridge.from_mjcf(str(path), dtype=dtype), str(path)
+        except (ValueError, NotImplementedError) as e:
+            raise UsageError(f"--system {name}: {e}") from None
+    raise UsageError(
+        f"--system: {name!r} is not two-link, a shipped model ({', '.join(bridge.model_names())}) "
+        "or an existing MJCF/URDF file"
+    )
+
+
+def _reference(text: str | None, n: int, q0: np.ndarray, horizon: float, dtype, two_link: bool):
+    """(reference builder taking q0, depends_on_q0, description)."""
+    import jax.numpy as jnp
+
+    from lagrax import control
+
+    if text is None:
+        text = (
+            "step:0.5,-0.3"
+            if two_link and n == 2
+            else "step:" + ",".join(f"{x + 0.2:g}" for x in q0)
+        )
+    kind, _, rest = text.partition(":")
+    if kind == "file":
+        return _file_reference(rest, n, dtype), False, text
+    fields = rest.split(":") if rest else []
+
+    def vec(i, name, default=None):
+        if i < len(fields) and fields[i] != "":
+            return _per_joint(fields[i], f"--reference {kind} {name}", n)
+        if default is None:
+            raise UsageError(f"--reference {kind}: missing {name} (format {kind}:{_FORMATS[kind]})")
+        return default
+
+    def scalar(i, name, default):
+        if i < len(fields) and fields[i] != "":
+            try:
+                value = float(fields[i])
+            except ValueError:
+                raise UsageError(
+                    f"--reference {kind}: {name} must be a number, got {fields[i]!r}"
+                ) from None
+            if not value > 0:
+                raise UsageError(f"--reference {kind}: {name} must be positive, got {value}")
+            return value
+        return default
+
+    if kind not in _FORMATS:
+        raise UsageError(
+            f"--reference: unknown kind {kind!r}; use one of "
+            + ", ".join(f"{k}:{v}" for k, v in _FORMATS.items())
+        )
+    if len(fields) > _FIELDS[kind]:
+        raise UsageError(
+            f"--reference {kind}: too many fields in {text!r} (format {kind}:{_FORMATS[kind]})"
+        )
+    a = lambda x: jnp.asarray(x, dtype)  # noqa: E731
+    if kind == "step":
+        goal = vec(0, "Q")
+        return (lambda q0: control.Step(a(goal))), False, text
+    if kind in ("cubic", "quintic", "minjerk"):
+        goal, T = vec(0, "Q"), scalar(1, "T", horizon / 2)
+        cls = {"cubic": control.Cubic, "quintic": control.Quintic, "minjerk": control.MinimumJerk}[
+            kind
+        ]
+        return (lambda q0: cls(a(q0), a(goal), a(T))), True, text
+    amplitude = vec(0, "A")
+    frequency = scalar(1, "F", 0.5)
+    centre = vec(2, "C", default=None) if len(fields) > 2 and fields[2] else None
+    if centre is None:
+        return (lambda q0: control.Sinusoid(a(amplitude), a(frequency), a(0.0), a(q0))), True, text
+    return (lambda q0: control.Sinusoid(a(amplitude), a(frequency), a(0.0), a(centre))), False, text
+
+
+_FORMATS = {
+    "step": "Q",
+    "cubic": "Q[:T]",
+    "quintic": "Q[:T]",
+    "minjerk": "Q[:T]",
+    "sine": "A[:F[:C]]",
+}
+_FIELDS = {"step": 1, "cubic": 2, "quintic": 2, "minjerk": 2, "sine": 3}
+
+
+def _file_reference(path: str, n: int, dtype):
+    import jax.numpy as jnp
+
+    from lagrax import control
+
+    p = pathlib.Path(path)
+    if not p.is_file():
+        raise UsageError(f"--reference file: no such file {path!r}")
+    try:
+        if p.suffix == ".npz":
+            data = np.load(p)
+            t, q = data["t"], data["q"]
+            qd = data["qd"] if "qd" in data else None
+            qdd = data["qdd"] if "qdd" in data else None
+        else:
+            table = np.loadtxt(p, delimiter=",", ndmin=2, comments="#")
+            t, q, qd, qdd = table[:, 0], table[:, 1:], None, None
+    except (OSError, KeyError, ValueError) as e:
+        raise UsageError(
+            f"--reference file: cannot read {path!r} as .npz (t, q[, qd, qdd]) or CSV "
+            f"(t, q1..qn): {e}"
+        ) from None
+    if q.ndim != 2 or q.shape[1] != n:
+        raise UsageError(f"--reference file: q must have {n} columns, got shape {q.shape}")
+    try:
+        ref = control.sampled(
+            jnp.asarray(t, dtype),
+            jnp.asarray(q, dtype),
+            None if qd is None else jnp.asarray(qd, dtype),
+            None if qdd is None else jnp.asarray(qdd, dtype),
+        )
+    except ValueError as e:
+        raise UsageError(f"--reference file: {e}") from None
+    return lambda q0: ref
+
+
+# --------------------------------------------------------------------------------------------
+# Metrics (numpy, per rollout and joint; NaN where undefined)
+# --------------------------------------------------------------------------------------------
+
+METRICS = {
+    "rmse": "rad",
+    "max_error": "rad",
+    "overshoot": "%",
+    "rise_time": "s",
+    "settling_time": "s",
+    "steady_state_error": "rad",
+    "peak_torque": "N m",
+}
+
+
+def tracking_metrics(t, q, q_ref, tau) -> dict[str, np.ndarray]:
+    """Tracking metrics of one rollout, each (n,).
+
+    With $e = q_{ref} - q$ and the move $\\Delta = q_{ref}(T) - q(0)$ towards the final
+    reference value: RMSE and max |e| over the horizon; overshoot = the largest excursion past
+    $q_{ref}(T)$ in the direction of the move, % of $|\\Delta|$; rise time from 10% to 90% of
+    the move; settling time = the first time after which $|q - q_{ref}(T)| \\le 2\\% |\\Delta|$;
+    steady-state error = mean |e| over the last 10% of the horizon; peak |tau|. Overshoot, rise
+    and settling times are NaN for joints that do not move ($|\\Delta| < 10^{-9}$) or never
+    rise/settle.
+    """
+    e = q_ref - q
+    out = {
+        "rmse": np.sqrt(np.mean(e**2, axis=0)),
+        "max_error": np.max(np.abs(e), axis=0),
+        "steady_state_error": np.mean(np.abs(e[-max(1, len(t) // 10) :]), axis=0),
+        "peak_torque": np.max(np.abs(tau), axis=0) if len(tau) else np.zeros(q.shape[1]),
+    }
+    final = q_ref[-1]
+    delta = final - q[0]
+    n = q.shape[1]
+    overshoot, rise, settle = (np.full(n, np.nan) for _ in range(3))
+    for j in range(n):
+        d = delta[j]
+        if abs(d) < 1e-9:
+            continue
+        progress = (q[:, j] - q[0, j]) / d  # 0 at the start, 1 at the goal
+        overshoot[j] = max(0.0, float(np.max(progress)) - 1.0) * 100.0
+        above10, above90 = np.nonzero(progress >= 0.1)[0], np.nonzero(progress >= 0.9)[0]
+        if len(above10) and len(above90):
+            rise[j] = t[above90[0]] - t[above10[0]]
+        outside = np.nonzero(np.abs(q[:, j] - final[j]) > 0.02 * abs(d))[0]
+        if len(outside) == 0:
+            settle[j] = 0.0
+        elif outside[-1] < len(t) - 1:
+            settle[j] = t[outside[-1] + 1]
+    out.update(overshoot=overshoot, rise_time=rise, settling_time=settle)
+    return out
+
+
+def _stats(values: np.ndarray) -> dict[str, float | None]:
+    """mean, std and percentiles over the batch (NaN-aware; None where nothing is defined)."""
+    finite = values[np.isfinite(values)]
+    if finite.size == 0:
+        return {k: None for k in ("mean", "std", "min", "p5", "p50", "p95", "max", "count")} | {
+            "count": 0
+        }
+    p5, p50, p95 = np.percentile(finite, [5, 50, 95])
+    return {
+        "mean": float(finite.mean()),
+        "std": float(finite.std()),
+        "min": float(finite.min()),
+        "p5": float(p5),
+        "p50": float(p50),
+        "p95": float(p95),
+        "max": float(finite.max()),
+        "count": int(finite.size),
+    }
+
+
+# --------------------------------------------------------------------------------------------
+# The run
+# --------------------------------------------------------------------------------------------
+
+
+def _default_gains(system, q0, controller: str):
+    """Triple pole at omega on each joint with m_i = M_ii(q0): kp = 3 w^2 m, ki = w^3 m,
+    kd = 3 w m (ki = 0 for pd-gravity)."""
+    import jax.numpy as jnp
+
+    from lagrax.dynamics import mass_matrix
+
+    m = np.maximum(np.diag(np.asarray(mass_matrix(system, jnp.asarray(q0)), np.float64)), 1e-6)
+    kp, ki, kd = 3 * _OMEGA**2 * m, _OMEGA**3 * m, 3 * _OMEGA * m
+    if controller == "pd-gravity":
+        ki = np.zeros_like(ki)
+    return kp, ki, kd
+
+
+def _chunk(steps: int, work: int, quiet: bool) -> int | None:
+    """Cycles per call for the progress bar: only for long runs; a divisor of steps when one
+    is near a tenth (one compiled chunk)."""
+    if quiet or work < 2_000_000 or steps < 20:
+        return None
+    for k in (10, 8, 12, 5, 16, 20, 4):
+        if steps % k == 0:
+            return steps // k
+    return -(-steps // 10)
+
+
+def run(args) -> int:
+    """Run `lagrax simulate`; 0 on success, 2 on a bad option (one line on stderr)."""
+    try:
+        return _run(args)
+    except UsageError as e:
+        print(f"lagrax simulate: error: {e}", file=sys.stderr)
+        return 2
+
+
+def _run(args) -> int:
+    _check_scalars(args)
+    randomize = _randomize(args.randomize)
+    import jax
+
+    if args.precision == "float64" and not jax.config.jax_enable_x64:
+        jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
+
+    from lagrax import control
+    from lagrax.dynamics.payload import scale_masses, with_payload
+
+    dtype = jnp.float64 if args.precision == "float64" else jnp.float32
+    system, system_name = _system(args.system, dtype)
+    n = system.n_dof
+    q0 = _per_joint(args.q0, "--q0", n, default=np.zeros(n))
+    horizon = args.steps * args.dt
+    make_ref, ref_needs_q0, ref_text = _reference(
+        args.reference, n, q0, horizon, dtype, system_name == "two-link"
+    )
+    if "payload" in randomize and not hasattr(system, "mass"):
+        raise UsageError("--randomize payload needs a chain model")
+
+    # Controller
+    ctrl_name = args.controller
+    gains = None
+    if ctrl_name != "computed-torque":
+        kp0, ki0, kd0 = _default_gains(system, q0, ctrl_name)
+        gains = {
+            "kp": _per_joint(args.kp, "--kp", n, kp0),
+            "ki": _per_joint(args.ki, "--ki", n, ki0),
+            "kd": _per_joint(args.kd, "--kd", n, kd0),
+        }
+    limit = _per_joint(args.torque_limit, "--torque-limit", n)
+    if limit is not None and not np.all(limit > 0):
+        raise UsageError(f"--torque-limit must be positive, got {args.torque_limit}")
+    options = dict(
+        dt=args.dt,
+        dtype=dtype,
+        torque_limit=limit,
+        limit=args.limit,
+        anti_windup=None if args.anti_windup == "none" else args.anti_windup,
+        derivative_filter=args.derivative_filter,
+        velocity=args.velocity,
+        noise_std=args.noise,
+        delay=args.delay if args.delay else None,
+    )
+    try:
+        if ctrl_name == "pid":
+            ctrl = control.make_pid(gains["kp"], gains["ki"], gains["kd"], **options)
+        elif ctrl_name == "pd-gravity":
+            ctrl = control.pd_gravity(system, gains["kp"], gains["kd"], ki=gains["ki"], **options)
+        elif ctrl_name == "computed-torque-pid":
+            ctrl = control.computed_torque_pid(
+                system, gains["kp"], gains["ki"], gains["kd"], **options
+            )
+        else:
+            ctrl = control.computed_torque(
+                system, torque_limit=limit, limit=args.limit, dtype=dtype
+            )
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+
+    # The batch: the plant (payload, masses), initial states, gains; the controller's model
+    # stays the nominal one (a model error is what randomising the plant studies).
+    B = args.batch
+    rng = np.random.default_rng(args.seed)
+    extras = {}
+    plant, batched = system, ["q0"]
+    if "payload" in randomize or "mass" in randomize:
+        lo, hi = randomize.get("payload", (0.0, 0.0))
+        payload = rng.uniform(lo, hi, size=B)
+        F = randomize.get("mass", (0.0,))[0]
+        scales = rng.uniform(1 - F, 1 + F, size=(B, n))
+        extras.update(payload=payload, mass_scale=scales)
+
+        def build(m, s):
+            return scale_masses(with_payload(system, m), s)
+
+        plant = jax.vmap(build)(jnp.asarray(payload, dtype), jnp.asarray(scales, dtype))
+        batched.append("system")
+    q0s = np.broadcast_to(q0, (B, n)).copy()
+    if "q0" in randomize:
+        q0s = q0s + rng.uniform(-1, 1, size=(B, n)) * randomize["q0"][0]
+        extras["q0"] = q0s
+    if "gains" in randomize and gains is not None:
+        F = randomize["gains"][0]
+        factors = {k: rng.uniform(1 - F, 1 + F, size=(B, n)) for k in gains}
+        ctrl = control.broadcast_batch(ctrl, B).replace(
+            **{k: jnp.asarray(gains[k] * factors[k], dtype) for k in gains}
+        )
+        extras.update({f"{k}_batch": gains[k] * factors[k] for k in gains})
+        batched.append("controller")
+    if ref_needs_q0 and "q0" in randomize:
+        reference = jax.vmap(make_ref)(jnp.asarray(q0s, dtype))
+        batched.append("reference")
+    else:
+        reference = make_ref(q0)
+    key = None
+    if args.noise is not None:
+        key = jax.random.split(jax.random.key(args.seed), B)
+        batched.append("key")
+
+    # Run, with a progress bar on long runs
+    chunk = _chunk(args.steps, B * args.steps, args.quiet)
+    bar = None
+    if chunk is not None:
+        from tqdm import tqdm
+
+        bar = tqdm(total=args.steps, unit="cycle", desc="lagrax simulate", file=sys.stderr)
+        done = [0]
+
+        def progress(k):
+            bar.update(k - done[0])
+            done[0] = k
+    else:
+        progress = None
+    start = time.perf_counter()
+    try:
+        traj = control.batch_rollout(
+            plant,
+            ctrl,
+            reference,
+            jnp.asarray(q0s, dtype),
+            steps=args.steps,
+            dt=args.dt,
+            integrator=args.integrator,
+            substeps=args.substeps,
+            key=key,
+            batched=tuple(batched),
+            chunk=chunk,
+            progress=progress,
+        )
+        traj = jax.tree_util.tree_map(np.asarray, traj)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    finally:
+        if bar is not None:
+            bar.close()
+    elapsed = time.perf_counter() - start
+
+    # Metrics over the accepted rollouts
+    diverged = np.asarray(traj.diverged)
+    per_rollout = [
+        tracking_metrics(traj.t[b], traj.q[b], traj.q_ref[b], traj.tau[b]) for b in range(B)
+    ]
+    names = list(getattr(system, "names", [f"q{i + 1}" for i in range(n)]))
+    metrics = {}
+    for metric in METRICS:
+        values = np.stack([m[metric] for m in per_rollout])  # (B, n)
+        values[diverged] = np.nan
+        metrics[metric] = {names[j]: _stats(values[:, j]) for j in range(n)}
+
+    out = pathlib.Path(args.out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise UsageError(f"--out: cannot create {str(out)!r}: {e}") from None
+    q_ref = traj.q_ref if "reference" in batched else traj.q_ref[0]
+    np.savez(
+        out / "trajectories.npz",
+        t=traj.t[0],
+        q=traj.q,
+        qd=traj.qd,
+        tau=traj.tau,
+        q_ref=q_ref,
+        diverged=diverged,
+        diverged_step=np.asarray(traj.diverged_step),
+        **extras,
+    )
+    config = {k: v for k, v in vars(args).items() if k not in ("func",)}
+    config.update(
+        system_resolved=system_name,
+        n_dof=n,
+        joint_names=names,
+        reference_resolved=ref_text,
+        q0_resolved=q0.tolist(),
+        gains=None if gains is None else {k: v.tolist() for k, v in gains.items()},
+        randomize_resolved={k: list(v) for k, v in randomize.items()},
+        batched=batched,
+    )
+    import lagrax
+
+    summary = {
+        "config": config,
+        "batch": B,
+        "diverged": int(diverged.sum()),
+        "diverged_indices": np.nonzero(diverged)[0][:1000].tolist(),
+        "metrics": metrics,
+        "units": METRICS,
+        "timing": {
+            "seconds": elapsed,
+            "steps_per_second": B * args.steps / elapsed,
+            "note": "includes compilation",
+        },
+        "versions": {"lagrax": lagrax.__version__, "jax": jax.__version__},
+        "device": str(jax.devices()[0]),
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n")
+    written = ["trajectories.npz", "summary.json"]
+    if not args.no_plot:
+        _plot(out / "tracking.png", traj, q_ref, diverged, names, system_name, ctrl_name)
+        written.append("tracking.png")
+    if not args.quiet:
+        _print_summary(summary, names, system_name, ctrl_name, args, elapsed)
+        print(f"wrote {', '.join(str(out / w) for w in written)}")
+    return 0
+
+
+def _plot(path, traj, q_ref, diverged, names, system_name, ctrl_name) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t = traj.t[0]
+    ok = ~diverged
+    n = len(names)
+    fig, axes = plt.subplots(n, 2, figsize=(10, 2.2 * n + 0.8), squeeze=False, sharex=True)
+    q, tau = traj.q[ok], traj.tau[ok]
+    refs = q_ref[ok] if q_ref.ndim == 3 else q_ref[None]
+    for j in range(n):
+        ax_q, ax_t = axes[j]
+        if len(q) > 1:
+            lo, mid, hi = np.percentile(q[:, :, j], [5, 50, 95], axis=0)
+            ax_q.fill_between(t, lo, hi, alpha=0.3, label="5-95%")
+            ax_q.plot(t, mid, label="median")
+            tlo, tmid, thi = np.percentile(tau[:, :, j], [5, 50, 95], axis=0)
+            ax_t.fill_between(t[:-1], tlo, thi, alpha=0.3)
+            ax_t.plot(t[:-1], tmid)
+        elif len(q) == 1:
+            ax_q.plot(t, q[0, :, j], label="q")
+            ax_t.plot(t[:-1], tau[0, :, j])
+        ax_q.plot(t, np.median(refs[:, :, j], axis=0), "k--", lw=1, label="reference")
+        ax_q.set_ylabel(f"{names[j]} [rad]")
+        ax_t.set_ylabel(f"tau {names[j]} [N m]")
+    axes[0, 0].legend(loc="best", fontsize=8)
+    axes[-1, 0].set_xlabel("t [s]")
+    axes[-1, 1].set_xlabel("t [s]")
+    title = f"lagrax simulate: {system_name}, {ctrl_name}, B = {len(diverged)}"
+    if diverged.any():
+        title += f" ({int(diverged.sum())} diverged, not shown)"
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def _fmt(x, digits=4) -> str:
+    return "-" if x is None else f"{x:.{digits}g}"
+
+
+def _print_summary(summary, names, system_name, ctrl_name, args, elapsed) -> None:
+    B = summary["batch"]
+    print(
+        f"lagrax simulate: {system_name}, {ctrl_name}, B = {B}, {args.steps} cycles of "
+        f"{args.dt * 1e3:g} ms ({args.integrator}, {args.precision}): {elapsed:.2f} s incl. "
+        f"compile, {summary['timing']['steps_per_second']:.3g} steps/s, "
+        f"{summary['diverged']} diverged"
+    )
+    col = 28 if B > 1 else 12
+    header = f"{'metric':<26}" + "".join(f"{name:>{col}}" for name in names)
+    print(header)
+    print("-" * len(header))
+    for metric, unit in METRICS.items():
+        cells = []
+        for name in names:
+            s = summary["metrics"][metric][name]
+            if B > 1:
+                cells.append(f"{_fmt(s['mean'], 3)} [{_fmt(s['p5'], 3)}, {_fmt(s['p95'], 3)}]")
+            else:
+                cells.append(_fmt(s["mean"]))
+        print(f"{metric + ' [' + unit + ']':<26}" + "".join(f"{c:>{col}}" for c in cells))
+    if B > 1:
+        print("(mean [5th, 95th percentile] over the rollouts that did not diverge)")

@@ -1,0 +1,105 @@
+"""`lagrax simulate`: the bare command works, outputs have the documented shapes, bad options
+exit with status 2 and one clear line."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from lagrax import cli
+from lagrax.simulate import tracking_metrics
+
+STEPS = ["--steps", "40", "--quiet"]
+
+
+def test_bare_command_writes_the_documented_outputs(tmp_path, capsys):
+    assert cli.main(["simulate", "--steps", "40", "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "lagrax simulate: two-link, pid, B = 1" in out and "rmse [rad]" in out
+    data = np.load(tmp_path / "trajectories.npz")
+    assert data["t"].shape == (41,)
+    assert data["q"].shape == (1, 41, 2) and data["qd"].shape == (1, 41, 2)
+    assert data["tau"].shape == (1, 40, 2) and data["q_ref"].shape == (41, 2)
+    assert data["diverged"].shape == (1,) and not data["diverged"].any()
+    np.testing.assert_allclose(data["q_ref"][0], [0.5, -0.3])
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["config"]["controller"] == "pid" and summary["batch"] == 1
+    assert set(summary["metrics"]) == {
+        "rmse",
+        "max_error",
+        "overshoot",
+        "rise_time",
+        "settling_time",
+        "steady_state_error",
+        "peak_torque",
+    }
+    assert summary["metrics"]["max_error"]["link1"]["mean"] == pytest.approx(0.5)
+    assert (tmp_path / "tracking.png").stat().st_size > 1000
+
+
+def test_randomised_batch(tmp_path):
+    args = ["simulate", "--batch", "5", "--randomize", "payload=0:2,mass=0.2", "--randomize"]
+    args += ["q0=0.05", "--reference", "quintic:1,-0.8:0.02", "--controller", "pd-gravity"]
+    assert cli.main(args + ["--no-plot", "--out", str(tmp_path)] + STEPS) == 0
+    data = np.load(tmp_path / "trajectories.npz")
+    assert data["q"].shape == (5, 41, 2) and data["q_ref"].shape == (5, 41, 2)  # q0 varies
+    assert np.all((0 <= data["payload"]) & (data["payload"] <= 2))
+    assert np.all((0.8 <= data["mass_scale"]) & (data["mass_scale"] <= 1.2))
+    np.testing.assert_allclose(data["q"][:, 0], data["q0"])
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["config"]["batched"] == ["q0", "system", "reference"]
+    assert summary["metrics"]["rmse"]["link2"]["count"] == 5
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--kp", "1,2,3"], "--kp: expected 1 or 2 values (one per joint), got 3"),
+        (["--kp", "one"], "--kp: expected a comma-separated list of numbers"),
+        (["--reference", "spiral:1"], "--reference: unknown kind 'spiral'"),
+        (["--reference", "quintic"], "--reference quintic: missing Q"),
+        (["--randomize", "payload=2:1"], "--randomize payload=LO:HI needs 0 <= LO <= HI"),
+        (["--randomize", "colour=1"], "--randomize: expected KEY=SPEC"),
+        (["--system", "nonexistent"], "--system: 'nonexistent' is not two-link"),
+        (["--batch", "0"], "--batch must be >= 1"),
+        (["--dt", "-1"], "--dt must be a positive number of seconds"),
+        (["--anti-windup", "conditional"], "--anti-windup needs --torque-limit"),
+        (["--controller", "computed-torque", "--kp", "1"], "do not apply to --controller"),
+        (["--torque-limit", "0"], "--torque-limit must be positive"),
+    ],
+)
+def test_bad_options_exit_2_with_one_clear_line(args, message, tmp_path, capsys):
+    code = cli.main(["simulate", *args, "--out", str(tmp_path), *STEPS])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert message in err, err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1
+
+
+def test_argparse_errors_exit_2_without_a_traceback():
+    result = subprocess.run(
+        [sys.executable, "-m", "lagrax.cli", "simulate", "--integrator", "leapfrog"],
+        capture_output=True,
+        text=True,
+    )
+    assert result.returncode == 2
+    assert "invalid choice: 'leapfrog'" in result.stderr and "Traceback" not in result.stderr
+
+
+def test_tracking_metrics_of_a_known_response():
+    # A first-order step response q = 1 - exp(-t/tau), reference 1: closed-form metrics.
+    tau_c = 0.1
+    t = np.linspace(0.0, 2.0, 2001)
+    q = (1 - np.exp(-t / tau_c))[:, None]
+    ref = np.ones_like(q)
+    m = tracking_metrics(t, q, ref, np.full((2000, 1), 3.0))
+    np.testing.assert_allclose(m["rise_time"], tau_c * np.log(9), atol=2e-3)  # 10% -> 90%
+    np.testing.assert_allclose(m["settling_time"], tau_c * np.log(50), atol=2e-3)  # 2% band
+    np.testing.assert_allclose(m["overshoot"], 0.0)
+    np.testing.assert_allclose(m["max_error"], 1.0)
+    np.testing.assert_allclose(m["peak_torque"], 3.0)
+    np.testing.assert_allclose(m["rmse"], np.sqrt(np.mean(np.exp(-2 * t / tau_c))), rtol=1e-12)
+    still = tracking_metrics(t, np.zeros_like(q), np.zeros_like(q), np.zeros((2000, 1)))
+    assert np.isnan(still["overshoot"][0]) and np.isnan(still["rise_time"][0])
