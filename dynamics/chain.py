@@ -332,30 +332,44 @@ def random_chain(
     )
 
 
+# Small matrix products written as broadcast multiply-adds rather than dot/einsum: on CPU, XLA
+# lowers a dot of 3x3 operands to a library call per product, while multiply-adds fuse with their
+# neighbours into one loop over the batch (several times faster once vmapped; benchmarks/).
+def _mv(A, x):
+    """A x for stacks of small matrices: (..., i, j), (..., j) -> (..., i)."""
+    return jnp.sum(A * x[..., None, :], axis=-1)
+
+
+def _mtv(A, x):
+    """A^T x: (..., j, i), (..., j) -> (..., i)."""
+    return jnp.sum(A * x[..., :, None], axis=-2)
+
+
+def _mm(A, B):
+    """A B: (..., i, k), (..., k, j) -> (..., i, j)."""
+    return jnp.sum(A[..., :, :, None] * B[..., None, :, :], axis=-2)
+
+
 def _joint_transforms(chain: Chain, q):
     """$e^{[S_i] q_i}$ for every joint at once, as R (n, 3, 3) and p (n, 3).
 
     Rodrigues' formula for a unit screw, with the angle q itself (no division, so exact and
-    smooth at q = 0): $R = I + \sin q\,[\omega] + (1 - \cos q)[\omega]^2$,
-    $p = (I q + (1 - \cos q)[\omega] + (q - \sin q)[\omega]^2)\, v$. A prismatic joint has
-    $\omega = 0$, where the same formula gives $R = I$, $p = v q$: one expression serves both
+    smooth at q = 0): $R = I + \\sin q\\,[\\omega] + (1 - \\cos q)[\\omega]^2$,
+    $p = (I q + (1 - \\cos q)[\\omega] + (q - \\sin q)[\\omega]^2)\\, v$. A prismatic joint has
+    $\\omega = 0$, where the same formula gives $R = I$, $p = v q$: one expression serves both
     joint types, so the chain needs no per-joint branch.
     """
     v, w = chain.screw[:, :3], chain.screw[:, 3:]
     W = jax.vmap(lie.hat)(w)
-    Wv = jnp.einsum("nij,nj->ni", W, v)
+    Wv = _mv(W, v)
     s, c = jnp.sin(q), jnp.cos(q)
     eye = jnp.eye(3, dtype=W.dtype)
-    R = eye + s[:, None, None] * W + (1.0 - c)[:, None, None] * (W @ W)
-    p = (
-        q[:, None] * v
-        + (1.0 - c)[:, None] * Wv
-        + (q - s)[:, None] * jnp.einsum("nij,nj->ni", W, Wv)
-    )
+    R = eye + s[:, None, None] * W + (1.0 - c)[:, None, None] * _mm(W, W)
+    p = q[:, None] * v + (1.0 - c)[:, None] * Wv + (q - s)[:, None] * _mv(W, Wv)
     return R, p
 
 
-def _forward_pass(chain: Chain, q):
+def forward_pass(chain: Chain, q):
     """One sweep down the chain: link poses and space Jacobian columns.
 
     Only the product $P_i = P_{i-1} e^{[S_i] q_i}$ is sequential (a short unrolled loop of
@@ -364,7 +378,7 @@ def _forward_pass(chain: Chain, q):
 
     Returns:
         R (n, 3, 3) and p (n, 3): link frame rotations and origins in the space frame;
-        J (n, 6): column i of the space Jacobian, $\mathrm{Ad}_{P_{i-1}} S_i$.
+        J (n, 6): column i of the space Jacobian, $\\mathrm{Ad}_{P_{i-1}} S_i$.
     """
     Rj, pj = _joint_transforms(chain, q)
     R, p = jnp.eye(3, dtype=Rj.dtype), jnp.zeros(3, dtype=pj.dtype)
@@ -372,39 +386,39 @@ def _forward_pass(chain: Chain, q):
     for i in range(chain.n_dof):
         R_prev.append(R)
         p_prev.append(p)
-        p = p + R @ pj[i]
-        R = R @ Rj[i]
+        p = p + _mv(R, pj[i])
+        R = _mm(R, Rj[i])
     R_prev, p_prev = jnp.stack(R_prev), jnp.stack(p_prev)
-    w = jnp.einsum("nij,nj->ni", R_prev, chain.screw[:, 3:])
-    v = jnp.einsum("nij,nj->ni", R_prev, chain.screw[:, :3]) + jnp.cross(p_prev, w)
-    R_joint = R_prev @ Rj
-    p_joint = p_prev + jnp.einsum("nij,nj->ni", R_prev, pj)
-    R_link = R_joint @ chain.home[:, :3, :3]
-    p_link = p_joint + jnp.einsum("nij,nj->ni", R_joint, chain.home[:, :3, 3])
+    w = _mv(R_prev, chain.screw[:, 3:])
+    v = _mv(R_prev, chain.screw[:, :3]) + jnp.cross(p_prev, w)
+    R_joint = _mm(R_prev, Rj)
+    p_joint = p_prev + _mv(R_prev, pj)
+    R_link = _mm(R_joint, chain.home[:, :3, :3])
+    p_link = p_joint + _mv(R_joint, chain.home[:, :3, 3])
     return R_link, p_link, jnp.concatenate([v, w], axis=1)
 
 
 def _com_positions(chain: Chain, R, p):
-    return p + jnp.einsum("nij,nj->ni", R, chain.com)
+    return p + _mv(R, chain.com)
 
 
-def kinetic_energy(chain: Chain, q, qd):
-    """$K = \sum_i \tfrac12 m_i |v_{c,i}|^2 + \tfrac12 \omega_{b,i}^T I_i \omega_{b,i}$, with
-    $v_{c,i} = v_i + \omega_i \times p_{c,i}$ from link i's space twist
-    $(v_i, \omega_i) = \sum_{j \le i} J_{s,j} \dot q_j$."""
-    R, p, J = _forward_pass(chain, q)
+def kinetic(chain: Chain, kinematics, qd):
+    """$K = \\sum_i \\tfrac12 m_i |v_{c,i}|^2 + \\tfrac12 \\omega_{b,i}^T I_i \\omega_{b,i}$, with
+    $v_{c,i} = v_i + \\omega_i \\times p_{c,i}$ from link i's space twist
+    $(v_i, \\omega_i) = \\sum_{j \\le i} J_{s,j} \\dot q_j$; `kinematics` is `forward_pass`'s."""
+    R, p, J = kinematics
     V = jnp.cumsum(J * qd[:, None], axis=0)  # space twists of the links
     v, w = V[:, :3], V[:, 3:]
     v_c = v + jnp.cross(w, _com_positions(chain, R, p))
-    w_b = jnp.einsum("nji,nj->ni", R, w)  # R^T w
-    rotational = jnp.einsum("ni,nij,nj->n", w_b, chain.inertia, w_b)
+    w_b = _mtv(R, w)
+    rotational = jnp.sum(w_b * _mv(chain.inertia, w_b), axis=1)
     return 0.5 * jnp.sum(chain.mass * jnp.sum(v_c * v_c, axis=1) + rotational)
 
 
-def potential_energy(chain: Chain, q):
-    """$P = -\sum_i m_i\, g \cdot p_{c,i}(q)$ (the lecture's $m g y$ for gravity along -y)."""
-    R, p, _ = _forward_pass(chain, q)
-    return -jnp.sum(chain.mass * (_com_positions(chain, R, p) @ chain.gravity))
+def potential(chain: Chain, kinematics):
+    """$P = -\\sum_i m_i\\, g \\cdot p_{c,i}$ (the lecture's $m g y$ for gravity along -y)."""
+    R, p, _ = kinematics
+    return -jnp.sum(chain.mass * jnp.sum(_com_positions(chain, R, p) * chain.gravity, axis=1))
 
 
 def _check_chain(chain) -> None:
@@ -426,7 +440,7 @@ def _link_index(chain: Chain, link: int) -> int:
 @_public
 def link_poses(chain: Chain, q) -> jax.Array:
     """Poses $T_i(q)$ of all link frames in the space frame, shape (n, 4, 4)."""
-    R, p, _ = _forward_pass(chain, _checks.vector(chain, q, "q"))
+    R, p, _ = forward_pass(chain, _checks.vector(chain, q, "q"))
     return jax.vmap(lie.make_pose)(R, p)
 
 
@@ -447,7 +461,7 @@ def forward_kinematics(chain: Chain, q, link: int = -1) -> jax.Array:
     """
     q = _checks.vector(chain, q, "q")
     k = _link_index(chain, link)
-    R, p, _ = _forward_pass(chain, q)
+    R, p, _ = forward_pass(chain, q)
     return lie.make_pose(R[k], p[k])
 
 
@@ -465,7 +479,7 @@ def space_jacobian(chain: Chain, q, link: int = -1) -> jax.Array:
     """
     q = _checks.vector(chain, q, "q")
     k = _link_index(chain, link)
-    _, _, J = _forward_pass(chain, q)
+    _, _, J = forward_pass(chain, q)
     return jnp.where(jnp.arange(chain.n_dof)[:, None] <= k, J, 0.0).T
 
 

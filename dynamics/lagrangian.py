@@ -102,28 +102,46 @@ def _state(system, q, qd=None):
     return q if qd is None else (q, _checks.vector(system, qd, "qd"))
 
 
-def _lagrangian(system, q, qd):
+def _split(system):
+    """The Lagrangian as $L(q, \\dot q) = \\ell(\\phi(q), \\dot q)$.
+
+    $\\phi$ is everything that depends on q alone: for a chain, the link poses and space
+    Jacobian columns of one forward pass; for a user's Lagrangian, q itself. The derivative
+    calls below are arranged around this split for speed: M is the Hessian of $\\ell$ in
+    $\\dot q$ at a fixed $\\phi$ (exact, and no derivative passes through the kinematics),
+    while h needs one reverse pass ($\\partial_q L$) and one forward pass
+    ($(\\partial_q \\partial_{\\dot q} L)\\,\\dot q$) through $\\phi$.
+    """
     if isinstance(system, chain.Chain):
-        return chain.kinetic_energy(system, q, qd) - chain.potential_energy(system, q)
-    L = system(q, qd)
-    if jnp.shape(L) != ():
-        raise ValueError(f"the Lagrangian must return a scalar, got shape {jnp.shape(L)}")
-    return L
+
+        def ell(kinematics, qd):
+            return chain.kinetic(system, kinematics, qd) - chain.potential(system, kinematics)
+
+        return functools.partial(chain.forward_pass, system), ell
+
+    def user_lagrangian(q, qd):
+        L = system(q, qd)
+        if jnp.shape(L) != ():
+            raise ValueError(f"the Lagrangian must return a scalar, got shape {jnp.shape(L)}")
+        return L
+
+    return (lambda q: q), user_lagrangian
+
+
+def _lagrangian(system, q, qd):
+    phi, ell = _split(system)
+    return ell(phi(q), qd)
 
 
 @_public
 def kinetic_energy(system, q, qd) -> jax.Array:
     """Kinetic energy $K(q, \\dot q) = \\tfrac12 \\dot q^T M(q) \\dot q$, a scalar (J)."""
     q, qd = _state(system, q, qd)
-    if isinstance(system, chain.Chain):
-        return chain.kinetic_energy(system, q, qd)
-    return _lagrangian(system, q, qd) - _lagrangian(system, q, jnp.zeros_like(qd))
+    return _lagrangian(system, q, qd) + _potential(system, q)
 
 
 def _potential(system, q):
-    if isinstance(system, chain.Chain):
-        return chain.potential_energy(system, q)
-    return -_lagrangian(system, q, jnp.zeros_like(q))
+    return -_lagrangian(system, q, jnp.zeros_like(q))  # P = -L(q, 0): K vanishes at rest
 
 
 @_public
@@ -132,18 +150,24 @@ def potential_energy(system, q) -> jax.Array:
     return _potential(system, _state(system, q))
 
 
-def _dL(system):
-    """$(\\partial L / \\partial q, \\partial L / \\partial \\dot q)$ as a function of (q, qd)."""
-    return jax.grad(functools.partial(_lagrangian, system), argnums=(0, 1))
-
-
 def _mass_matrix_at(system, q, qd):
-    # Forward mode over the qd-gradient: n cheap JVPs of one reverse pass. Exact, since the
-    # Hessian of K in qd is M (constant in qd for a mechanical system).
-    def dL_dqd(qd):
-        return _dL(system)(q, qd)[1]
+    # Forward mode over the qd-gradient of ell at fixed kinematics: n JVPs of a small reverse
+    # pass, none of which goes through the forward kinematics.
+    phi, ell = _split(system)
+    return jax.jacfwd(jax.grad(ell, argnums=1), argnums=1)(phi(q), qd)
 
-    return jax.jacfwd(dL_dqd)(qd)
+
+def _d_dt_momentum(system, q, qd, qdd):
+    """$\\frac{d}{dt} \\partial_{\\dot q} L$ along $(\\dot q, \\ddot q)$, with
+    $\\partial_q L$: one JVP and one gradient."""
+    phi, ell = _split(system)
+
+    def momentum(q, qd):
+        return jax.grad(ell, argnums=1)(phi(q), qd)
+
+    dL_dq = jax.grad(_lagrangian, argnums=1)(system, q, qd)
+    _, d_dt = jax.jvp(momentum, (q, qd), (qd, qdd))
+    return d_dt, dL_dq
 
 
 @_public
@@ -176,11 +200,8 @@ def gravity(system, q) -> jax.Array:
 
 
 def _bias(system, q, qd):
-    def dL(q):
-        return _dL(system)(q, qd)
-
-    (dL_dq, _), (_, d_dt_dL_dqd) = jax.jvp(dL, (q,), (qd,))
-    return d_dt_dL_dqd - dL_dq
+    d_dt, dL_dq = _d_dt_momentum(system, q, qd, jnp.zeros_like(qd))
+    return d_dt - dL_dq
 
 
 @_public
@@ -249,19 +270,6 @@ def cholesky_solve(M, b):
     return jnp.stack(x)
 
 
-def _mass_matrix_and_bias(system, q, qd):
-    """M(q) and h(q, qd) from one linearisation of the Lagrangian's gradient: h is the JVP in
-    direction (qd, 0), the columns of M are the JVPs in directions (0, e_j)."""
-    (dL_dq, _), lin = jax.linearize(_dL(system), q, qd)
-    n = q.shape[0]
-    zeros = jnp.zeros_like(q)
-    eye = jnp.eye(n, dtype=qd.dtype)
-    tangents_q = jnp.concatenate([qd[None], jnp.zeros((n, n), q.dtype)])
-    tangents_qd = jnp.concatenate([zeros[None].astype(qd.dtype), eye])
-    _, d_dL_dqd = jax.vmap(lin)(tangents_q, tangents_qd)
-    return d_dL_dqd[1:], d_dL_dqd[0] - dL_dq
-
-
 @_public
 def forward_dynamics(system, q, qd, tau) -> jax.Array:
     """Forward dynamics $\\ddot q = M^{-1} (\\tau - h)$ by a Cholesky solve, shape (n,).
@@ -278,8 +286,8 @@ def forward_dynamics(system, q, qd, tau) -> jax.Array:
     """
     q, qd = _state(system, q, qd)
     tau = _checks.vector(system, tau, "tau")
-    M, h = _mass_matrix_and_bias(system, q, qd)
-    return cholesky_solve(M, tau - h)
+    M = _mass_matrix_at(system, q, qd)
+    return cholesky_solve(M, tau - _bias(system, q, qd))
 
 
 @_public
@@ -295,5 +303,5 @@ def inverse_dynamics(system, q, qd, qdd) -> jax.Array:
     """
     q, qd = _state(system, q, qd)
     qdd = _checks.vector(system, qdd, "qdd")
-    (dL_dq, _), (_, d_dt_dL_dqd) = jax.jvp(_dL(system), (q, qd), (qd, qdd))
-    return d_dt_dL_dqd - dL_dq
+    d_dt, dL_dq = _d_dt_momentum(system, q, qd, qdd)
+    return d_dt - dL_dq
