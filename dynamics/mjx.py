@@ -705,21 +705,26 @@ def _integrator_type(name: str):
         raise ValueError(f"integrator must be one of {tuple(_INTEGRATORS)}, got {name!r}") from None
 
 
+def _as_model_dtype(name: str, x, shape: tuple, dtype):
+    """x as a `dtype` array of `shape`, or a ValueError (never a silent downcast)."""
+    x = jnp.asarray(x)
+    if x.shape != shape:
+        raise ValueError(f"{name} must have shape {shape} for this model, got {x.shape}")
+    if jnp.finfo(jnp.result_type(x, float)).bits > jnp.finfo(dtype).bits:
+        raise ValueError(
+            f"{name} is {x.dtype} but the MJX model is {dtype}; enable jax_enable_x64 before "
+            f"mjx_model/put_model, or pass {dtype} inputs"
+        )
+    return x.astype(dtype)
+
+
 def _state_for(m, q, qd, tau):
-    """MJX data at (q, qd) with qfrc_applied = tau; refuses a silent downcast."""
+    """MJX data at (q, qd) with qfrc_applied = tau."""
     d = _mjx.make_data(m)
-    out = []
-    for name, x in (("q", q), ("qd", qd), ("tau", tau)):
-        x = jnp.asarray(x)
-        if x.shape != (m.nv,):
-            raise ValueError(f"{name} must have shape ({m.nv},) for this model, got {x.shape}")
-        if jnp.finfo(jnp.result_type(x, float)).bits > jnp.finfo(d.qpos.dtype).bits:
-            raise ValueError(
-                f"{name} is {x.dtype} but the MJX model is {d.qpos.dtype}; enable jax_enable_x64 "
-                f"before mjx_model/put_model, or pass {d.qpos.dtype} inputs"
-            )
-        out.append(x.astype(d.qpos.dtype))
-    q, qd, tau = out
+    q, qd, tau = (
+        _as_model_dtype(k, x, (m.nv,), d.qpos.dtype)
+        for k, x in zip(("q", "qd", "tau"), (q, qd, tau), strict=True)
+    )
     return d.replace(qpos=q, qvel=qd, qfrc_applied=tau)
 
 
@@ -933,7 +938,10 @@ def _rollout(m, q0, qd0, dt, torques, controller_state, *, steps, integrator, co
     m = m.tree_replace(
         {"opt.integrator": _INTEGRATORS[integrator], "opt.timestep": jnp.asarray(dt, dtype)}
     )
-    xs = jnp.zeros((steps, m.nv), dtype) if torques is None else torques.astype(dtype)
+    if torques is None:
+        xs = jnp.zeros((steps, m.nv), dtype)
+    else:
+        xs = _as_model_dtype("torques", torques, (steps, m.nv), dtype)
 
     def step(carry, tau_k):
         d, state = carry
