@@ -10,9 +10,10 @@ For a shipped model (default `arm6`, the 6-joint UR5-like arm) this times, jitte
   `qfrc_bias`), and the whole `mjx.forward` (which also factors M and solves for `qacc`).
 
 Both are checked against each other first (relative to the largest entry; the run stops if they
-disagree). A timing is the median over `--repeats` rounds of (wall time of a call) with
-`block_until_ready`, each round calling often enough to last `--min-time` seconds; compile time
-is the first call's.
+disagree). A timing is the wall time of a call with `block_until_ready`, averaged over a round
+of calls lasting about `--min-time` seconds; the functions take turns in each of `--repeats`
+rounds, and the table gives the best round (the least disturbed by other load, as `timeit`
+advises) and the median; ratios use the best. Compile time is the first call's.
 
 XLA_FLAGS: `--xla_cpu_use_fusion_emitters=false` is added unless XLA_FLAGS already sets
 `xla_cpu_use_fusion_emitters`: without it MJX on CPU (jax >= 0.7) is 10-100x slower on chains of
@@ -49,20 +50,34 @@ def _parse(argv=None):
     return args
 
 
-def _time(fn, *, repeats: int, min_time: float) -> float:
-    """Median seconds per call of a (compiled) function that blocks on its result."""
-    start, calls = time.perf_counter(), 0
-    while time.perf_counter() - start < min_time / 4 or calls < 2:  # calibrate the round length
-        fn()
-        calls += 1
-    per_round = max(1, int(calls * min_time / (time.perf_counter() - start)))
-    rounds = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        for _ in range(per_round):
+def _time(fns: dict, *, repeats: int, min_time: float) -> dict:
+    """Per call of each (compiled, blocking) function: best wall s, median wall s, median CPU s.
+
+    The functions take turns within every round, so a burst of load from elsewhere on a shared
+    machine hits all of them alike. The best wall-clock round is the least disturbed estimate
+    (as `timeit` advises); the CPU time (all of the process's threads) does not count time spent
+    waiting for a core, so it is the steadier measure of work on a busy machine.
+    """
+    per_round = {}
+    for name, fn in fns.items():  # calibrate: calls per round lasting about min_time
+        start, calls = time.perf_counter(), 0
+        while time.perf_counter() - start < min_time / 4 or calls < 2:
             fn()
-        rounds.append((time.perf_counter() - start) / per_round)
-    return statistics.median(rounds)
+            calls += 1
+        per_round[name] = max(1, int(calls * min_time / (time.perf_counter() - start)))
+    wall = {name: [] for name in fns}
+    cpu = {name: [] for name in fns}
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            start, start_cpu = time.perf_counter(), time.process_time()
+            for _ in range(per_round[name]):
+                fn()
+            wall[name].append((time.perf_counter() - start) / per_round[name])
+            cpu[name].append((time.process_time() - start_cpu) / per_round[name])
+    return {
+        name: (min(wall[name]), statistics.median(wall[name]), statistics.median(cpu[name]))
+        for name in fns
+    }
 
 
 def main(argv=None):
@@ -152,14 +167,10 @@ def main(argv=None):
     if bad:
         raise SystemExit(f"lagrax and MJX disagree beyond {tol:g}: {bad}")
 
-    rows = {
-        name: _time(
-            lambda f=f, a=a: jax.block_until_ready(f(*a)),
-            repeats=args.repeats,
-            min_time=args.min_time,
-        )
-        for name, (f, *a) in calls.items()
-    }
+    fns = {name: (lambda f=f, a=a: jax.block_until_ready(f(*a))) for name, (f, *a) in calls.items()}
+    timings = _time(fns, repeats=args.repeats, min_time=args.min_time)
+    rows = {name: best for name, (best, _, _) in timings.items()}
+    cpu_rows = {name: c for name, (_, _, c) in timings.items()}
 
     cpu = platform.processor() or platform.machine()
     load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
@@ -168,24 +179,26 @@ def main(argv=None):
         f"{os.cpu_count()} CPU cores ({cpu}), load average {load}; jax {jax.__version__}, "
         f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}\n"
     )
-    base_smooth = rows["MJX kinematics..crb, com_vel, rne"]
-    base_forward = rows["MJX mjx.forward (M, bias)"]
-    print("| computation | per call (ms) | per state (us) | vs MJX smooth | compile (s) |")
-    print("|---|---:|---:|---:|---:|")
-    for name, t in rows.items():
+    print(
+        "| computation | wall, best (ms) | wall, median (ms) | CPU, median (ms) "
+        "| per state, best (us) | vs MJX smooth, wall | vs MJX smooth, CPU | compile (s) |"
+    )
+    print("|---|---:|---:|---:|---:|---:|---:|---:|")
+    smooth = "MJX kinematics..crb, com_vel, rne"
+    for name, (t, median, c) in timings.items():
         print(
-            f"| {name} | {t * 1e3:.2f} | {t / B * 1e6:.2f} | {t / base_smooth:.2f}x "
-            f"| {compile_s[name]:.1f} |"
+            f"| {name} | {t * 1e3:.2f} | {median * 1e3:.2f} | {c * 1e3:.2f} | {t / B * 1e6:.2f} "
+            f"| {t / rows[smooth]:.2f}x | {c / cpu_rows[smooth]:.2f}x | {compile_s[name]:.1f} |"
         )
-    ratio = rows["lagrax mass_matrix + bias"]
-    print(
-        f"\nlagrax M + bias / MJX smooth M + bias = {ratio / base_smooth:.2f}; "
-        f"lagrax M + bias / mjx.forward = {ratio / base_forward:.2f} (> 1: lagrax is slower)."
-    )
-    print(
-        "lagrax forward_dynamics / mjx.forward = "
-        f"{rows['lagrax forward_dynamics'] / base_forward:.2f}."
-    )
+    for label, r in (("wall, best", rows), ("CPU, median", cpu_rows)):
+        print(
+            f"\n{label}: lagrax M + bias / MJX smooth M + bias = "
+            f"{r['lagrax mass_matrix + bias'] / r[smooth]:.2f}; lagrax M + bias / mjx.forward = "
+            f"{r['lagrax mass_matrix + bias'] / r['MJX mjx.forward (M, bias)']:.2f}; "
+            f"lagrax forward_dynamics / mjx.forward = "
+            f"{r['lagrax forward_dynamics'] / r['MJX mjx.forward (M, bias)']:.2f} "
+            f"(> 1: lagrax is slower)"
+        )
     agreement = ", ".join(f"{k} {v:.1e}" for k, v in errors.items())
     print(f"agreement (max error / max entry): {agreement}")
 
