@@ -80,6 +80,17 @@ def _time(fns: dict, *, repeats: int, min_time: float) -> dict:
     }
 
 
+def _cpu_name() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
 def main(argv=None):
     args = _parse(argv)
     import jax
@@ -172,7 +183,7 @@ def main(argv=None):
     rows = {name: best for name, (best, _, _) in timings.items()}
     cpu_rows = {name: c for name, (_, _, c) in timings.items()}
 
-    cpu = platform.processor() or platform.machine()
+    cpu = _cpu_name()
     load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
     print(
         f"M + bias at B = {B} states, {args.model} ({n} joints), {args.dtype}, jitted + vmapped; "
