@@ -1,0 +1,566 @@
+"""Batched closed-loop rollouts: lagrax against MJX on the same model, integrator and dtype.
+
+For the lecture's two-link arm and the shipped 6-joint arm (`load_model("two_link")`,
+`load_model("arm6")`; MJX gets the same chains through `to_mjcf`), each engine runs B rollouts
+of T control cycles (default B in 1, 1024, 16384 and T = 1000, dt = 1 ms) of the same closed
+loop: the lecture's PID (`lagrax.control.make_pid`, gains from diag M(q0)) tracking a step of
+0.2 rad on every joint from seeded random initial states, and one integrator step per cycle.
+
+- lagrax: `lagrax.control.batch_rollout` (a vmapped `lax.scan`; sharded over the devices when
+  there are several).
+- lagrax-L (two-link only): the same loop on a hand-written `LagrangianSystem` of the same arm
+  (L written out in scalars): what the autodiff Lagrangian costs without the chain's algebra.
+- MJX: `jax.vmap` of `lagrax.dynamics.mjx.mjx_rollout` (a `lax.scan` of `mjx.step` with the
+  same PID object as controller, torques through `qfrc_applied`).
+
+Both store the whole trajectory. Reported: compile time (first call minus a timed call),
+run time (best of the timed calls), steps per second = B T / run time, and the ratio
+lagrax / MJX. Before timing, the engines' final states at B = 1 are compared (they must agree
+to 1e-4 in float32, 1e-8 in float64).
+
+XLA_FLAGS: on CPU, MJX on chains of 5+ bodies is 10-100x slower with XLA's fusion emitters
+(jax >= 0.7; jax issue 33761, mujoco issue 2957). Every engine runs twice, in separate worker
+processes (XLA reads the flag at startup): with the default emitters ("fusion on") and with
+`--xla_cpu_use_fusion_emitters=false` ("fusion off"). On GPU the flag does nothing and only one
+variant runs. A measurement whose projected time (from the previous batch size) exceeds
+`--max-seconds` is skipped and reported as such.
+
+Gradients (lagrax, `--grad-batch` rollouts, default 1024): the cost is the mean squared tracking
+error of the batch, differentiated with respect to the PID gains (kp, ki, kd: 3n numbers) in
+reverse mode (`jax.grad`) and forward mode (`jax.jacfwd`), each timed against the forward
+rollout of the same batch. Memory: the temporary buffer size XLA reports for the gradient of
+one 10,000-step rollout with and without `checkpoint` (`compiled.memory_analysis()`).
+
+Usage (from the repository root):
+
+    python benchmarks/bench_rollout.py                      # the full table (long on CPU)
+    python benchmarks/bench_rollout.py --quick              # B in 1, 256; T = 200; no MJX grads
+    python benchmarks/bench_rollout.py --batches 1,1024 --models two_link --json out.json
+    options: --steps --dtype float32|float64 --integrator euler|rk4 --engines lagrax,mjx
+             --fusion on,off --max-seconds --grad-batch --no-grad --no-memory --markdown PATH
+"""
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+FUSION_OFF = "--xla_cpu_use_fusion_emitters=false"
+MODELS = ("two_link", "arm6")
+DT = 1e-3
+
+
+# --------------------------------------------------------------------------------------------
+# Worker (one engine, one model, one XLA_FLAGS setting; prints one JSON line per result)
+# --------------------------------------------------------------------------------------------
+
+
+def _emit(record: dict) -> None:
+    print("RESULT " + json.dumps(record), flush=True)
+
+
+def _setup(dtype: str):
+    import jax
+
+    jax.config.update("jax_enable_x64", dtype == "float64")
+    return jax
+
+
+def _hand_two_link(jnp):
+    from lagrax.dynamics import LagrangianSystem
+
+    def L(q, qd):  # the lecture's arm: m1 = m2 = 1 kg at the ends of 1 m links, g along -y
+        c1, s1 = jnp.cos(q[0]), jnp.sin(q[0])
+        c12, s12 = jnp.cos(q[0] + q[1]), jnp.sin(q[0] + q[1])
+        w1, w12 = qd[0], qd[0] + qd[1]
+        v2x, v2y = -s1 * w1 - s12 * w12, c1 * w1 + c12 * w12
+        return 0.5 * w1**2 + 0.5 * (v2x**2 + v2y**2) - 9.81 * (2 * s1 + s12)
+
+    return LagrangianSystem(L, 2)
+
+
+def _problem(model: str, dtype: str, B: int, seed: int = 0):
+    """The shared closed loop: chain, PID, reference and B initial states."""
+    import jax.numpy as jnp
+    import numpy as np
+    from lagrax.dynamics import mass_matrix
+    from lagrax.dynamics.mjx import load_model
+
+    from lagrax import control
+
+    dt = jnp.float64 if dtype == "float64" else jnp.float32
+    chain = load_model(model, dtype=dt)
+    n = chain.n_dof
+    q_home = np.full(n, 0.1)
+    m = np.diag(np.asarray(mass_matrix(chain, jnp.asarray(q_home, dt)), np.float64))
+    w = 8.0
+    pid = control.make_pid(3 * w * w * m, w**3 * m, 3 * w * m, dt=DT, dtype=dt)
+    ref = control.Step(jnp.asarray(q_home + 0.2, dt))
+    rng = np.random.default_rng(seed)
+    q0s = jnp.asarray(q_home + rng.uniform(-0.05, 0.05, size=(B, n)), dt)
+    return chain, pid, ref, q0s
+
+
+def _time(fn, repeats: int):
+    """(first-call seconds, best of `repeats` later calls)."""
+    import jax
+
+    start = time.perf_counter()
+    jax.block_until_ready(fn())
+    first = time.perf_counter() - start
+    best = float("inf")
+    for _ in range(repeats):
+        start = time.perf_counter()
+        jax.block_until_ready(fn())
+        best = min(best, time.perf_counter() - start)
+    return first, best
+
+
+def _rollout_fn(engine: str, model: str, dtype: str, B: int, steps: int, integrator: str):
+    """A no-argument function running the batch; also returns (final q of rollout 0, diverged)."""
+    import jax
+    import jax.numpy as jnp
+
+    from lagrax import control
+
+    chain, pid, ref, q0s = _problem(model, dtype, B)
+    if engine == "lagrax-L":
+        chain = _hand_two_link(jnp)
+    if engine in ("lagrax", "lagrax-L"):
+
+        def run():
+            traj = control.batch_rollout(chain, pid, ref, q0s, steps=steps, integrator=integrator)
+            return traj.q, traj.diverged
+
+        return run
+    from lagrax.dynamics.mjx import mjx_model, mjx_rollout
+
+    _, m = mjx_model(chain)
+
+    def controller(t, q, qd, state):
+        return pid(t, q, qd, ref(t), state)
+
+    @jax.jit
+    def batched(q0s):
+        def one(q0):
+            r = mjx_rollout(
+                m,
+                q0,
+                jnp.zeros_like(q0),
+                dt=DT,
+                steps=steps,
+                integrator=integrator,
+                controller=controller,
+                controller_state=pid.init(q0),
+            )
+            return r.q, ~r.finite
+
+        return jax.vmap(one)(q0s)
+
+    return lambda: batched(q0s)
+
+
+def _worker_rollouts(spec: dict) -> None:
+    jax = _setup(spec["dtype"])
+    import numpy as np
+
+    device = str(jax.devices()[0])
+    previous = None  # (B, run seconds) of the last measured size, for the projection
+    for B in spec["batches"]:
+        base = {k: spec[k] for k in ("engine", "model", "fusion", "dtype", "integrator", "steps")}
+        base.update(B=B, device=device, devices=len(jax.devices()))
+        repeats = spec["repeats"]
+        if previous is not None:
+            one_run = previous[1] * B / previous[0]
+            repeats = repeats if one_run < 30 else 1  # long runs: one timed call
+            if one_run * (1 + repeats) > spec["max_seconds"]:
+                projected = one_run * (1 + repeats)
+                _emit(dict(base, skipped=f"projected {projected:.0f} s > --max-seconds"))
+                continue
+        fn = _rollout_fn(
+            spec["engine"], spec["model"], spec["dtype"], B, spec["steps"], spec["integrator"]
+        )
+        first, run = _time(fn, repeats)
+        q, diverged = fn()
+        _emit(
+            dict(
+                base,
+                compile_s=max(first - run, 0.0),
+                run_s=run,
+                steps_per_s=B * spec["steps"] / run,
+                diverged=int(np.sum(np.asarray(diverged))),
+                q_final=np.asarray(q[0, -1], np.float64).tolist(),
+            )
+        )
+        previous = (B, run)
+
+
+def _worker_grads(spec: dict) -> None:
+    jax = _setup(spec["dtype"])
+    import jax.numpy as jnp
+
+    from lagrax import control
+
+    chain, pid, ref, q0s = _problem(spec["model"], spec["dtype"], spec["B"])
+    steps, integrator = spec["steps"], spec["integrator"]
+
+    def cost(gains):
+        traj = control.batch_rollout(
+            chain, pid.replace(**gains), ref, q0s, steps=steps, integrator=integrator
+        )
+        return jnp.mean(traj.error**2)
+
+    gains = pid.gains
+    forward = jax.jit(cost)
+    reverse = jax.jit(jax.grad(cost))
+    fwd_mode = jax.jit(jax.jacfwd(cost))
+    base = {k: spec[k] for k in ("model", "fusion", "dtype", "integrator", "steps", "B")}
+    base.update(engine="lagrax", device=str(jax.devices()[0]), params=3 * chain.n_dof)
+    times = {}
+    for name, fn in (
+        ("rollout cost", forward),
+        ("grad reverse", reverse),
+        ("grad forward", fwd_mode),
+    ):
+        first, run = _time(lambda fn=fn: fn(gains), spec["repeats"])
+        times[name] = run
+        _emit(
+            dict(
+                base,
+                mode=name,
+                compile_s=max(first - run, 0.0),
+                run_s=run,
+                ratio=run / times["rollout cost"],
+            )
+        )
+
+
+def _worker_memory(spec: dict) -> None:
+    jax = _setup(spec["dtype"])
+    import jax.numpy as jnp
+
+    from lagrax import control
+
+    chain, pid, ref, q0s = _problem(spec["model"], spec["dtype"], 1)
+    steps = spec["steps"]
+    for checkpoint in (None, 100):
+
+        def cost(gains, checkpoint=checkpoint):
+            traj = control.rollout(
+                chain, pid.replace(**gains), ref, q0s[0], steps=steps, checkpoint=checkpoint
+            )
+            return jnp.mean(traj.error**2)
+
+        start = time.perf_counter()
+        compiled = jax.jit(jax.grad(cost)).lower(pid.gains).compile()
+        compile_s = time.perf_counter() - start
+        mem = compiled.memory_analysis()
+        _emit(
+            dict(
+                model=spec["model"],
+                dtype=spec["dtype"],
+                steps=steps,
+                checkpoint=checkpoint,
+                temp_bytes=int(getattr(mem, "temp_size_in_bytes", -1)),
+                output_bytes=int(getattr(mem, "output_size_in_bytes", -1)),
+                compile_s=compile_s,
+                kind="memory",
+            )
+        )
+
+
+# --------------------------------------------------------------------------------------------
+# Driver
+# --------------------------------------------------------------------------------------------
+
+
+def _spawn(kind: str, spec: dict, fusion: str, timeout: float) -> list[dict]:
+    env = dict(os.environ)
+    flags = env.get("XLA_FLAGS", "").replace(FUSION_OFF, "").strip()
+    if fusion == "off":
+        flags = (flags + " " + FUSION_OFF).strip()
+    env["XLA_FLAGS"] = flags
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", kind, json.dumps(spec)]
+    try:
+        proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout)
+    except subprocess.TimeoutExpired as e:
+        out = e.stdout.decode() if isinstance(e.stdout, bytes) else (e.stdout or "")
+        records = [json.loads(line[7:]) for line in out.splitlines() if line.startswith("RESULT ")]
+        return records + [
+            dict(spec, fusion=fusion, error=f"worker timed out after {timeout:.0f} s")
+        ]
+    records = [
+        json.loads(line[7:]) for line in proc.stdout.splitlines() if line.startswith("RESULT ")
+    ]
+    if proc.returncode != 0:
+        tail = proc.stderr.strip().splitlines()[-3:]
+        records.append(dict(spec, fusion=fusion, error=" | ".join(tail)))
+    return records
+
+
+def _machine() -> dict:
+    import jax
+
+    info = {
+        "python": platform.python_version(),
+        "jax": jax.__version__,
+        "platform": platform.platform(),
+        "processor": platform.processor() or platform.machine(),
+        "cpus": os.cpu_count(),
+        "backend": jax.default_backend(),
+        "devices": [str(d) for d in jax.devices()],
+    }
+    try:
+        import mujoco
+
+        info["mujoco"] = mujoco.__version__
+    except ImportError:
+        pass
+    try:
+        cpu = Path("/proc/cpuinfo").read_text()
+        info["cpu_model"] = next(
+            ln.split(":", 1)[1].strip() for ln in cpu.splitlines() if ln.startswith("model name")
+        )
+    except (OSError, StopIteration):
+        pass
+    try:
+        info["commit"] = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], cwd=HERE, capture_output=True, text=True
+        ).stdout.strip()
+    except OSError:
+        pass
+    return info
+
+
+def _fmt_rate(x) -> str:
+    if x is None:
+        return "-"
+    for unit, scale in (("M", 1e6), ("k", 1e3)):
+        if x >= scale:
+            return f"{x / scale:.3g}{unit}"
+    return f"{x:.3g}"
+
+
+def _tables(records: list[dict], machine: dict, args) -> str:
+    lines = []
+    lines.append(
+        f"Machine: {machine.get('cpu_model', machine['processor'])}, {machine['cpus']} CPUs, "
+        f"backend {machine['backend']} ({', '.join(machine['devices'])}); jax {machine['jax']}, "
+        f"mujoco {machine.get('mujoco', '?')}, lagrax commit {machine.get('commit', '?')}."
+    )
+    lines.append(
+        f"{args.steps} cycles of {DT * 1e3:g} ms, {args.integrator}, {args.dtype}; steps/s = B T / "
+        "best run time; compile = first call - best run."
+    )
+    lines.append("")
+    lines.append(
+        "| model | B | engine | fusion | steps/s | run s | compile s "
+        "| vs MJX (same fusion) | vs best MJX |"
+    )
+    lines.append("|---|---:|---|---|---:|---:|---:|---:|---:|")
+    roll = [r for r in records if "mode" not in r and r.get("kind") != "memory" and "B" in r]
+    for model in args.models:
+        for B in args.batches:
+            rows = [r for r in roll if r.get("model") == model and r.get("B") == B]
+            mjx_best = max(
+                (r.get("steps_per_s", 0) for r in rows if r.get("engine") == "mjx"), default=0
+            )
+            for r in sorted(rows, key=lambda r: (r["engine"], r["fusion"])):
+                if "error" in r:
+                    what = f"error: {r['error'][:80]}"
+                    lines.append(f"| {model} | {B} | {r['engine']} | {r['fusion']} | {what} |||||")
+                    continue
+                if "skipped" in r:
+                    what = f"skipped ({r['skipped']})"
+                    lines.append(f"| {model} | {B} | {r['engine']} | {r['fusion']} | {what} |||||")
+                    continue
+                same = next(
+                    (
+                        m
+                        for m in rows
+                        if m.get("engine") == "mjx"
+                        and m.get("fusion") == r["fusion"]
+                        and "steps_per_s" in m
+                    ),
+                    None,
+                )
+                ratio = (
+                    "-"
+                    if same is None or r["engine"] == "mjx"
+                    else f"{r['steps_per_s'] / same['steps_per_s']:.2f}x"
+                )
+                best = (
+                    "-"
+                    if not mjx_best or r["engine"] == "mjx"
+                    else f"{r['steps_per_s'] / mjx_best:.2f}x"
+                )
+                div = f" ({r['diverged']} diverged)" if r.get("diverged") else ""
+                rate = _fmt_rate(r["steps_per_s"]) + div
+                lines.append(
+                    f"| {model} | {B} | {r['engine']} | {r['fusion']} | {rate} "
+                    f"| {r['run_s']:.3g} | {r['compile_s']:.3g} | {ratio} | {best} |"
+                )
+    grads = [r for r in records if "mode" in r]
+    if grads:
+        lines.append("")
+        lines.append(
+            "Gradient of the batch's mean squared tracking error with respect to the PID gains:"
+        )
+        lines.append("")
+        lines.append("| model | B | fusion | what | params | run s | x rollout | compile s |")
+        lines.append("|---|---:|---|---|---:|---:|---:|---:|")
+        for r in grads:
+            if "error" in r:
+                what = f"error: {r['error'][:80]}"
+                lines.append(
+                    f"| {r.get('model')} | {r.get('B')} | {r.get('fusion')} | {what} |||||"
+                )
+                continue
+            lines.append(
+                f"| {r['model']} | {r['B']} | {r['fusion']} | {r['mode']} | {r['params']} "
+                f"| {r['run_s']:.3g} | {r['ratio']:.2f} | {r['compile_s']:.3g} |"
+            )
+    memory = [r for r in records if r.get("kind") == "memory"]
+    if memory:
+        lines.append("")
+        lines.append("Memory of the reverse-mode gradient of one rollout (XLA temporary buffers):")
+        lines.append("")
+        lines.append("| model | steps | checkpoint | temp MiB | compile s |")
+        lines.append("|---|---:|---|---:|---:|")
+        for r in memory:
+            if "error" in r:
+                lines.append(f"| {r.get('model')} | | | error: {r['error'][:80]} | |")
+                continue
+            lines.append(
+                f"| {r['model']} | {r['steps']} | {r['checkpoint'] or 'none'} | "
+                f"{r['temp_bytes'] / 2**20:.1f} | {r['compile_s']:.3g} |"
+            )
+    checks = _parity(roll)
+    if checks:
+        lines.append("")
+        lines.append("Parity at B = 1 (final state, max |q_lagrax - q_MJX|): " + "; ".join(checks))
+    return "\n".join(lines)
+
+
+def _parity(roll: list[dict]) -> list[str]:
+    out = []
+    for r in roll:
+        if r.get("engine") != "lagrax" or r.get("B") != 1 or "q_final" not in r:
+            continue
+        m = next(
+            (
+                m
+                for m in roll
+                if m.get("engine") == "mjx"
+                and m.get("model") == r["model"]
+                and m.get("B") == 1
+                and "q_final" in m
+            ),
+            None,
+        )
+        if m is not None:
+            err = max(abs(a - b) for a, b in zip(r["q_final"], m["q_final"], strict=True))
+            out.append(f"{r['model']} ({r['fusion']}): {err:.2e}")
+    return sorted(set(out))
+
+
+def main(argv=None) -> int:
+    if argv is None:
+        argv = sys.argv[1:]
+    if argv[:1] == ["--worker"]:
+        kind, spec = argv[1], json.loads(argv[2])
+        {"rollouts": _worker_rollouts, "grads": _worker_grads, "memory": _worker_memory}[kind](spec)
+        return 0
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument(
+        "--quick", action="store_true", help="B in 1, 256; T = 200; memory at 2,000 steps"
+    )
+    p.add_argument("--batches", help="comma list of batch sizes (default 1,1024,16384)")
+    p.add_argument("--steps", type=int, help="control cycles T (default 1000)")
+    p.add_argument("--models", default=",".join(MODELS))
+    p.add_argument("--engines", default="lagrax,lagrax-L,mjx")
+    p.add_argument("--fusion", default="on,off", help="XLA CPU fusion emitters: on,off (CPU only)")
+    p.add_argument("--dtype", choices=("float32", "float64"), default="float32")
+    p.add_argument("--integrator", choices=("euler", "rk4"), default="euler")
+    p.add_argument("--repeats", type=int, default=2, help="timed calls after the first")
+    p.add_argument("--max-seconds", type=float, default=300.0, help="skip a size projected longer")
+    p.add_argument(
+        "--grad-batch", type=int, help="rollouts in the gradient benchmark (default 1024)"
+    )
+    p.add_argument("--no-grad", action="store_true")
+    p.add_argument("--no-memory", action="store_true")
+    p.add_argument(
+        "--memory-steps", type=int, help="horizon of the memory measurement (default 10000)"
+    )
+    p.add_argument("--json", help="write all records to this JSON file")
+    p.add_argument("--markdown", help="write the tables to this Markdown file")
+    args = p.parse_args(argv)
+    args.batches = [
+        int(b) for b in (args.batches or ("1,256" if args.quick else "1,1024,16384")).split(",")
+    ]
+    args.steps = args.steps or (200 if args.quick else 1000)
+    args.grad_batch = args.grad_batch or (64 if args.quick else 1024)
+    args.memory_steps = args.memory_steps or (2000 if args.quick else 10000)
+    args.models = [m for m in args.models.split(",") if m]
+    engines = [e for e in args.engines.split(",") if e]
+    machine = _machine()
+    fusions = [f for f in args.fusion.split(",") if f] if machine["backend"] == "cpu" else ["n/a"]
+    records = []
+
+    def run(kind, spec, fusion, timeout):
+        print(
+            f"# {kind} {spec.get('engine', '')} {spec['model']} fusion={fusion}",
+            file=sys.stderr,
+            flush=True,
+        )
+        got = _spawn(kind, dict(spec, fusion=fusion), "off" if fusion == "off" else "on", timeout)
+        for r in got:
+            print("  " + json.dumps(r), file=sys.stderr, flush=True)
+        records.extend(got)
+
+    common = dict(
+        dtype=args.dtype, integrator=args.integrator, steps=args.steps, repeats=args.repeats
+    )
+    for model in args.models:
+        for engine in engines:
+            if engine == "lagrax-L" and model != "two_link":
+                continue
+            for fusion in fusions:
+                spec = dict(
+                    common,
+                    engine=engine,
+                    model=model,
+                    batches=args.batches,
+                    max_seconds=args.max_seconds,
+                )
+                run(
+                    "rollouts",
+                    spec,
+                    fusion,
+                    timeout=args.max_seconds * (len(args.batches) + 2) + 600,
+                )
+    if not args.no_grad:
+        for model in args.models:
+            for fusion in fusions:
+                spec = dict(common, model=model, B=args.grad_batch)
+                run("grads", spec, fusion, timeout=3 * args.max_seconds + 600)
+    if not args.no_memory:
+        for model in args.models:
+            spec = dict(common, model=model, steps=args.memory_steps)
+            run("memory", spec, fusions[-1], timeout=1800)
+    text = _tables(records, machine, args)
+    print(text)
+    if args.json:
+        Path(args.json).write_text(json.dumps({"machine": machine, "records": records}, indent=1))
+    if args.markdown:
+        Path(args.markdown).write_text(text + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
