@@ -332,22 +332,22 @@ def random_chain(
     )
 
 
-# Small matrix products written as broadcast multiply-adds rather than dot/einsum: on CPU, XLA
-# lowers a dot of 3x3 operands to a library call per product, while multiply-adds fuse with their
-# neighbours into one loop over the batch (several times faster once vmapped; benchmarks/).
+# Stacked small products. Measured on CPU (vmapped over 1024 states, float32): dot/einsum beat
+# the same products written as broadcast multiply-adds by 2-4x at run time, though they compile
+# slower; benchmarks/bench_dynamics.py --variants holds the comparison.
 def _mv(A, x):
     """A x for stacks of small matrices: (..., i, j), (..., j) -> (..., i)."""
-    return jnp.sum(A * x[..., None, :], axis=-1)
+    return jnp.einsum("...ij,...j->...i", A, x)
 
 
 def _mtv(A, x):
     """A^T x: (..., j, i), (..., j) -> (..., i)."""
-    return jnp.sum(A * x[..., :, None], axis=-2)
+    return jnp.einsum("...ji,...j->...i", A, x)
 
 
 def _mm(A, B):
     """A B: (..., i, k), (..., k, j) -> (..., i, j)."""
-    return jnp.sum(A[..., :, :, None] * B[..., None, :, :], axis=-2)
+    return jnp.matmul(A, B)
 
 
 def _joint_transforms(chain: Chain, q):
