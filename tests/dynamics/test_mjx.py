@@ -748,8 +748,11 @@ def arm6_rollout_setup():
     return arm, mx, jnp.asarray(q0), jnp.zeros(6), jnp.asarray(torques)
 
 
+@pytest.mark.slow  # MJX's RK4 step compiles in ~15-25 s on a 2-core CPU
 @pytest.mark.parametrize(
-    "rollout, reference", [(euler_rollout, reference_euler), (rk4_rollout, reference_rk4)]
+    "rollout, reference",
+    [(euler_rollout, reference_euler), (rk4_rollout, reference_rk4)],
+    ids=["euler", "rk4"],
 )
 def test_arm6_torque_rollout_matches_mjx(arm6_rollout_setup, rollout, reference):
     arm, mx, q0, qd0, torques = arm6_rollout_setup
