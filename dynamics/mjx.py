@@ -47,9 +47,15 @@ $$\\begin{aligned}
 $$q_{k+1} = q_k + h \\textstyle\\sum_i b_i u_i, \\qquad v_{k+1} = v_k + h \\sum_i b_i a_i,
 \\qquad t_{k+1} = t_k + h.$$
 
-MJX forms the sums in the order $b_1 (\\cdot)_1 + b_2 (\\cdot)_2 + b_3 (\\cdot)_3 + b_4
-(\\cdot)_4$ with $b_2 = b_3 = 1/3$ as the float `1.0 / 3.0`; the stage times $t_k + c_i h$ only
-matter to time-dependent model parts (none here). Four `forward` calls per step.
+In floating point MJX evaluates the stages as `q_k + h * (c_i * u_{i-1})` and
+`v_k + h * (c_i * a_{i-1})`, the sums in the order $b_1 (\\cdot)_1 + b_2 (\\cdot)_2 + b_3
+(\\cdot)_3 + b_4 (\\cdot)_4$ with the floats `1.0 / 6.0` and `1.0 / 3.0`, and the update as
+`q_k + h * sum_u`, `v_k + h * sum_a` (Euler: `v_k + a_k * h`, then `q_k + h * v_{k+1}`). Fed
+MJX's accelerations, an integrator that keeps these orders reproduces MJX's step bit for bit;
+lagrax's accelerations differ from MJX's by round-off (other algorithms), so its trajectories
+agree with MJX's to round-off and its growth (about 1e-11 rad over 2,000 steps of the 6-joint
+arm, see the tests). The stage times $t_k + c_i h$ only matter to time-dependent model parts
+(none here). Four `forward` calls per step.
 
 After `mjx.step` the derived fields of `d` (qacc, qfrc_bias, the mass matrix, positions of
 bodies) are stale: they belong to the state *before* the step (Euler) or to the last RK4 stage.
