@@ -27,6 +27,7 @@ from collections.abc import Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
+
 from lagrax.dynamics import _checks, lie
 
 __all__ = [

@@ -26,6 +26,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+
 from lagrax.dynamics import _checks, chain
 
 __all__ = [
