@@ -88,10 +88,10 @@ def _problem(model: str, dtype: str, B: int, seed: int = 0):
     """The shared closed loop: chain, PID, reference and B initial states."""
     import jax.numpy as jnp
     import numpy as np
-    from lagrax.dynamics import mass_matrix
-    from lagrax.dynamics.mjx import load_model
 
     from lagrax import control
+    from lagrax.dynamics import mass_matrix
+    from lagrax.dynamics.mjx import load_model
 
     dt = jnp.float64 if dtype == "float64" else jnp.float32
     chain = load_model(model, dtype=dt)

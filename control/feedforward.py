@@ -23,6 +23,7 @@ import functools
 
 import jax
 import jax.numpy as jnp
+
 from lagrax.control.pid import LIMITS, PID, apply_limit, make_pid
 from lagrax.dynamics import Chain, LagrangianSystem, gravity, inverse_dynamics
 

@@ -21,6 +21,7 @@ the resulting divergence per batch element (`Trajectory.diverged`) rather than r
 
 import jax
 import jax.numpy as jnp
+
 from lagrax.dynamics import forward_dynamics
 
 __all__ = ["INTEGRATORS", "euler_step", "rk4_step", "integrate"]

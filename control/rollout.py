@@ -36,6 +36,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+
 from lagrax.control import integrators
 from lagrax.control.reference import as_reference
 
@@ -381,7 +382,8 @@ def _batch_size(args: dict, names: Sequence[str]) -> int:
             if not shape:
                 raise ValueError(
                     f"batched argument {name!r} has a scalar leaf; every leaf needs a leading "
-                    "batch axis"
+                    "batch axis (build the batch with jax.vmap of a builder, or broadcast_batch "
+                    "and replace)"
                 )
             sizes.setdefault(name, shape[0])
             if shape[0] != sizes[name]:

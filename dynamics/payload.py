@@ -12,6 +12,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
+
 from lagrax.dynamics import chain as _chain
 
 __all__ = ["with_payload", "scale_masses"]

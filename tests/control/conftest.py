@@ -7,6 +7,7 @@ comparisons and the chain-specific tests use `lagrax.dynamics` chains.
 
 import jax.numpy as jnp
 import pytest
+
 from lagrax.dynamics import LagrangianSystem
 
 

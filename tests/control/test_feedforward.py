@@ -5,6 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+
 from lagrax.control import (
     ComputedTorque,
     GravityCompensation,

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+
 from lagrax.control import euler_step, integrate, rk4_step
 from lagrax.dynamics import LagrangianSystem, forward_dynamics
 

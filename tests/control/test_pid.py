@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+
 from lagrax.control import PID, GravityCompensation, ReferenceValue, apply_limit, make_pid
 from lagrax.dynamics import gravity, planar_two_link
 
