@@ -40,6 +40,7 @@ from lagrax.dynamics.mjx import (
     model_xml,
     to_mjcf,
 )
+from lagrax.dynamics.payload import scale_masses, with_payload
 
 __all__ = [
     "PRISMATIC",
@@ -77,4 +78,7 @@ __all__ = [
     "model_names",
     "model_xml",
     "to_mjcf",
+    # payloads and mass changes (dynamics/payload.py)
+    "scale_masses",
+    "with_payload",
 ]
