@@ -306,7 +306,10 @@ def _auto_limit(system, q0):
     return np.ceil(2.0 * G + 10.0 * inertia)
 
 
-def _run(args) -> int:
+def build(args):
+    """The tuning problem the options describe: `(problem, info)`, info a dict of the parsed
+    options (system, names, q0, reference text, torque limit, randomisation, rule and initial
+    gains, baselines, replays, budget). Raises `UsageError` on a bad option."""
     opts = _check(args)
     randomize = opts["randomize"]
     import jax
@@ -318,7 +321,6 @@ def _run(args) -> int:
     from lagrax import control
     from lagrax import optimize as opt
 
-    t_start = time.perf_counter()
     dtype = jnp.float64 if args.precision == "float64" else jnp.float32
     system, system_name = _system(args.system, dtype)
     n = system.n_dof
@@ -405,6 +407,33 @@ def _run(args) -> int:
     except ValueError as e:
         raise UsageError(str(e)) from None
 
+    info = dict(
+        opts,
+        system=system,
+        system_name=system_name,
+        names=names,
+        q0=q0,
+        ref_text=ref_text,
+        limit=limit,
+        rule=rule,
+        init=init,
+        dtype=dtype,
+    )
+    return problem, info
+
+
+def _run(args) -> int:
+    t_start = time.perf_counter()
+    problem, info = build(args)
+    import jax
+    import jax.numpy as jnp
+
+    from lagrax import optimize as opt
+
+    system_name, names, q0, ref_text = (info[k] for k in ("system_name", "names", "q0", "ref_text"))
+    limit, randomize, rule, init = (info[k] for k in ("limit", "randomize", "rule", "init"))
+    dtype, n, B = info["dtype"], problem.n_dof, problem.batch
+    opts = info
     out = pathlib.Path(args.out)
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -548,18 +577,8 @@ def _run(args) -> int:
             mjx = None
 
     elapsed = time.perf_counter() - t_start
-    run_info = dict(
-        system=system,
-        system_name=system_name,
-        names=names,
-        q0=q0,
-        ref_text=ref_text,
-        limit=limit,
-        randomize=randomize,
-        interrupted=interrupted,
-        elapsed=elapsed,
-    )
-    result = _result(args, problem, tuned, relay, search, sections, order, mjx, run_info)
+    info.update(interrupted=interrupted, elapsed=elapsed)
+    result = _result(args, problem, tuned, relay, search, sections, order, mjx, info)
     _write_text(out / "result.json", json.dumps(result, indent=1, allow_nan=False) + "\n")
     _write_text(out / "history.csv", _history_csv(tuned, names, B))
     written = ["result.json", "history.csv"]

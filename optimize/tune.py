@@ -47,6 +47,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+
 from lagrax.control import (
     PID,
     Trajectory,
@@ -165,9 +166,9 @@ def make_scenarios(
     """Sample a batch of B scenarios, drawing exactly as `lagrax simulate --randomize` does.
 
     With `rng = numpy.random.default_rng(seed)`: if a payload range or a mass fraction is
-    given, first B payloads $m_b \sim U(lo, hi)$ (0 without a payload), then mass factors
-    $s_{bi} \sim U(1 - f, 1 + f)$ (1 without a fraction); then, with a spread D, initial
-    states $q_{0,b} = q_0 + D\, U(-1, 1)^n$. Noise keys are
+    given, first B payloads $m_b \\sim U(lo, hi)$ (0 without a payload), then mass factors
+    $s_{bi} \\sim U(1 - f, 1 + f)$ (1 without a fraction); then, with a spread D, initial
+    states $q_{0,b} = q_0 + D\\, U(-1, 1)^n$. Noise keys are
     `jax.random.split(jax.random.key(seed), B)`. So `lagrax simulate --seed S --batch B
     --randomize ...` replays the same plants and noise.
 
@@ -661,6 +662,13 @@ def _all_finite(tree):
     return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(tree)]))
 
 
+def _diverged(aux, S):
+    """The (S,) divergence flags in an objective's aux dict (all False if it has none)."""
+    if isinstance(aux, dict) and "diverged" in aux:
+        return jnp.asarray(aux["diverged"], bool)
+    return jnp.zeros(S, bool)
+
+
 def _tree_where(pred, a, b):
     return jax.tree_util.tree_map(lambda x, y: jnp.where(pred, x, y), a, b)
 
@@ -729,8 +737,8 @@ class MinimizeResult(NamedTuple):
         initial_loss: (S,) each start's loss at its initial point.
         history: one dict per evaluation round (iteration 0 is the initial points): "iteration",
             "evaluations" (cumulative, counting every start), "loss", "grad_norm", "lr",
-            "accepted" (each (S,)), "best_loss" (the best so far, a float) and "theta" (the
-            evaluated points, numpy, with the start axis).
+            "accepted" (each (S,)), "best_loss" (the best so far, a float), and "theta" and
+            "grad" (the evaluated points and their gradients, numpy, with the start axis).
         iterations: the optimiser steps taken.
         evaluations: objective evaluations (each with its gradient), S per round.
         reason: why it stopped: "iterations", "converged", "learning rate", "interrupted".
@@ -860,6 +868,7 @@ def minimize(
             "evaluations": evaluations,
             "loss": np.asarray(loss, np.float64),
             "grad_norm": np.asarray(jax.vmap(_global_norm)(grad), np.float64),
+            "grad": jax.tree_util.tree_map(np.asarray, grad),
             "lr": np.asarray(lr, np.float64),
             "accepted": np.asarray(accepted),
             "best_loss": float(best),
@@ -872,9 +881,7 @@ def minimize(
     state = None
     try:
         loss, grad, aux = vg(fun, theta, args)
-        diverged = (
-            aux.get("diverged", jnp.zeros(S, bool)) if isinstance(aux, dict) else jnp.zeros(S, bool)
-        )
+        diverged = _diverged(aux, S)
         ok = jnp.isfinite(loss) & jax.vmap(_all_finite)(grad) & ~diverged
         if not bool(jnp.any(ok)):
             raise ValueError(
@@ -902,11 +909,7 @@ def minimize(
         for it in range(1, iters + 1):
             cand, new_opt = _propose(optimizer, state, lower, upper, hyper["clip"])
             loss, grad, aux = vg(fun, cand, args)
-            diverged = (
-                aux.get("diverged", jnp.zeros(S, bool))
-                if isinstance(aux, dict)
-                else jnp.zeros(S, bool)
-            )
+            diverged = _diverged(aux, S)
             state, ok = _accept(
                 state, cand, new_opt, loss, grad, diverged, hyper["lr_cut"], hyper["min_lr"]
             )
@@ -1251,6 +1254,7 @@ def relay_gains(
     zeta: float = 1.0,
     amplitude=None,
     hysteresis=None,
+    steps: int | None = None,
 ) -> RelayResult:
     """The Ziegler-Nichols-style baseline from one simulated relay experiment per joint.
 
@@ -1272,6 +1276,8 @@ def relay_gains(
         zeta: damping ratio of the test's damping.
         amplitude: d, (n,) or (), N m (default: the rule's $K_p \\cdot 0.05$ rad).
         hysteresis: h, rad (default: 3 times the noise level, 0 without noise).
+        steps: cycles of each experiment (default: the problem's, at least 0.5 s worth, so
+            that the second half holds several periods).
 
     Returns:
         A `RelayResult`.
@@ -1303,7 +1309,7 @@ def relay_gains(
         q0,
         q0,
         problem.qd0,
-        steps=problem.steps,
+        steps=max(problem.steps, math.ceil(0.5 / problem.dt)) if steps is None else steps,
         dt=problem.dt,
         batched=("controller",),
         integrator=problem.integrator,

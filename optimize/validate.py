@@ -21,6 +21,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+
 from lagrax.control import Trajectory
 from lagrax.dynamics import mjx_model, mjx_rollout
 from lagrax.optimize.cost import trajectory_cost
