@@ -1,0 +1,602 @@
+"""Identification of a serial chain's inertial parameters (and joint friction) from data.
+
+Standard inertial parameters. Per link i, in its own frame,
+$\\pi_i = (m, m c_x, m c_y, m c_z, I_{xx}, I_{xy}, I_{xz}, I_{yy}, I_{yz}, I_{zz}) \\in
+\\mathbb{R}^{10}$, with $I = I_c + m(|c|^2 E - c c^T)$ the rotational inertia about the link
+frame's origin. The kinetic and potential energies, and so $\\tau$, are linear in
+$\\pi = (\\pi_1, \\dots, \\pi_n)$ (Atkeson, An and Hollerbach 1986):
+
+$\\tau = Y(q, \\dot q, \\ddot q)\\, \\pi$,
+
+and lagrax gets the regressor Y exactly as the Jacobian of `inverse_dynamics` with respect to
+$\\pi$ (`regressor`; Jacobian of a linear map, so the same at every $\\pi$). With friction the
+vector gains $f_v$ (viscous) and $f_c$ (Coulomb) per joint,
+$\\tau_f = f_v \\odot \\dot q + f_c \\odot \\mathrm{sign}(\\dot q)$, still linear.
+
+Identifiability. Stacked over samples, $W \\pi = T$ with W (N n, p). Its rank r is usually
+below p: some parameters never act on the joints (a base link's mass) or only in combination.
+QR with column pivoting, $W P = Q R$, gives r independent columns and the base parameters
+$\\pi_b = \\pi_1 + R_{11}^{-1} R_{12} \\pi_2 = K \\pi$ (Gautier 1990), which least squares
+determines uniquely (`identifiability`, `least_squares`).
+
+Physical consistency. Least squares can return a link with negative mass or an inertia that
+no body has. A body is physical exactly when its pseudo-inertia
+$J = \\begin{bmatrix} \\tfrac12 \\mathrm{tr}(I) E - I & m c \\\\ m c^T & m \\end{bmatrix}$
+is positive definite (Wensing, Kim and Slotine 2017): m > 0, $I_c \\succ 0$ and the triangle
+inequality. `fit_consistent` writes $J = U U^T$ with U upper triangular with an exponentiated
+diagonal (the log-Cholesky parameterisation of Rucker and Wensing 2022), so every iterate is
+physical, and minimises the torque loss with optax.
+"""
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import scipy.linalg
+
+from lagrax.dynamics import Chain, inverse_dynamics, make_chain
+from lagrax.optimize.data import Dataset, chunked
+
+__all__ = [
+    "LINK_PARAMETERS",
+    "ConsistentFit",
+    "Friction",
+    "Identifiability",
+    "LeastSquares",
+    "fit_consistent",
+    "friction_torque",
+    "identifiability",
+    "inertial_parameters",
+    "is_physical",
+    "least_squares",
+    "parameter_names",
+    "predict_torque",
+    "pseudo_inertia",
+    "regressor",
+    "stacked_regressor",
+    "torque_nmse",
+    "with_inertial_parameters",
+]
+
+LINK_PARAMETERS = ("m", "mc_x", "mc_y", "mc_z", "I_xx", "I_xy", "I_xz", "I_yy", "I_yz", "I_zz")
+_SYM = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))  # the 6 unique entries of I, in order
+
+
+@functools.partial(
+    jax.tree_util.register_dataclass, data_fields=["viscous", "coulomb"], meta_fields=[]
+)
+@dataclasses.dataclass(frozen=True)
+class Friction:
+    """Joint friction $\\tau_f = f_v \\odot \\dot q + f_c \\odot \\mathrm{sign}(\\dot q)$.
+
+    Attributes:
+        viscous: (n,) $f_v \\ge 0$, N m s/rad.
+        coulomb: (n,) $f_c \\ge 0$, N m.
+    """
+
+    viscous: jax.Array
+    coulomb: jax.Array
+
+
+def friction_torque(friction: Friction, qd) -> jax.Array:
+    """$\\tau_f = f_v \\odot \\dot q + f_c \\odot \\mathrm{sign}(\\dot q)$, shape (n,)."""
+    return friction.viscous * qd + friction.coulomb * jnp.sign(qd)
+
+
+def _check_chain(chain):
+    if not isinstance(chain, Chain):
+        raise ValueError(f"identification needs a lagrax.dynamics.Chain, got {type(chain)}")
+
+
+def parameter_names(chain: Chain, *, friction: bool = False) -> tuple[str, ...]:
+    """Names of the entries of $\\pi$: "link2.mc_x", ..., then "joint1.fv", "joint1.fc", ...
+
+    Example:
+        >>> from lagrax.dynamics import planar_two_link
+        >>> parameter_names(planar_two_link())[:3]
+        ('link1.m', 'link1.mc_x', 'link1.mc_y')
+    """
+    _check_chain(chain)
+    names = [f"{link}.{p}" for link in chain.names for p in LINK_PARAMETERS]
+    if friction:
+        names += [f"{link}.fv" for link in chain.names] + [f"{link}.fc" for link in chain.names]
+    return tuple(names)
+
+
+def _link_vector(m, com, inertia_c):
+    """$\\pi_i$ (10,) from m, c (3,) and the inertia about the COM (3, 3)."""
+    h = m * com
+    inertia_o = inertia_c + m * (
+        jnp.dot(com, com) * jnp.eye(3, dtype=com.dtype) - jnp.outer(com, com)
+    )
+    return jnp.concatenate([m[None], h, jnp.stack([inertia_o[i, j] for i, j in _SYM])])
+
+
+def _link_fields(pi):
+    """m, c, I_c from $\\pi_i$ (10,): the inverse of `_link_vector` (needs m != 0)."""
+    m, h = pi[0], pi[1:4]
+    I = jnp.array([[0, 1, 2], [1, 3, 4], [2, 4, 5]])
+    inertia_o = pi[4:][I]
+    com = h / m
+    inertia_c = inertia_o - m * (
+        jnp.dot(com, com) * jnp.eye(3, dtype=pi.dtype) - jnp.outer(com, com)
+    )
+    return m, com, inertia_c
+
+
+def inertial_parameters(chain: Chain) -> jax.Array:
+    """The chain's standard inertial parameters $\\pi$, shape (10 n,) (module docstring).
+
+    Example:
+        >>> from lagrax.dynamics import planar_two_link
+        >>> pi = inertial_parameters(planar_two_link(m1=2.0))  # point mass at the frame origin
+        >>> print(pi[:4])
+        [2. 0. 0. 0.]
+    """
+    _check_chain(chain)
+    return jax.vmap(_link_vector)(chain.mass, chain.com, chain.inertia).reshape(-1)
+
+
+def with_inertial_parameters(chain: Chain, pi, *, validate: bool = False) -> Chain:
+    """The chain with its masses, COMs and inertias replaced by those of $\\pi$ (10 n,).
+
+    Traceable (for `jax.jacfwd`); no physical check unless `validate` (then through
+    `make_chain`, which raises for a non-physical $\\pi$). Every mass must be non-zero.
+    """
+    _check_chain(chain)
+    pi = jnp.asarray(pi)
+    if pi.shape[-1:] != (10 * chain.n_dof,) or pi.ndim != 1:
+        raise ValueError(f"pi must have shape ({10 * chain.n_dof},), got {pi.shape}")
+    m, com, inertia = jax.vmap(_link_fields)(pi.reshape(chain.n_dof, 10))
+    out = dataclasses.replace(chain, mass=m, com=com, inertia=inertia)
+    if validate:
+        return make_chain(
+            out.screw, out.home, out.mass, out.com, out.inertia, out.gravity,
+            joint_types=out.joint_types, names=out.names,
+        )  # fmt: skip
+    return out
+
+
+def _nominal(chain: Chain):
+    # The point at which the (constant) Jacobian is taken: unit masses at the link origins with
+    # unit inertia, so the pi -> Chain map (which divides by m) is smooth there.
+    link = jnp.array([1.0, 0, 0, 0, 1.0, 0, 0, 1.0, 0, 1.0], chain.dtype)
+    return jnp.tile(link, chain.n_dof)
+
+
+def _regressor(chain: Chain, q, qd, qdd, friction: bool):
+    def tau(pi):
+        return inverse_dynamics(with_inertial_parameters(chain, pi), q, qd, qdd)
+
+    Y = jax.jacfwd(tau)(_nominal(chain))
+    if friction:
+        Y = jnp.concatenate([Y, jnp.diag(qd), jnp.diag(jnp.sign(qd))], axis=1)
+    return Y
+
+
+def regressor(chain: Chain, q, qd, qdd, *, friction: bool = False) -> jax.Array:
+    """The regressor $Y(q, \\dot q, \\ddot q)$ with $\\tau = Y \\pi$, shape (n, p).
+
+    $Y = \\partial \\tau / \\partial \\pi$ by forward-mode autodiff of `inverse_dynamics`; since
+    $\\tau$ is linear in $\\pi$ this is exact and independent of the chain's own parameters
+    (only its kinematics and gravity enter). p = 10 n, or 12 n with friction (columns
+    $\\mathrm{diag}(\\dot q)$ and $\\mathrm{diag}(\\mathrm{sign}\\,\\dot q)$ appended).
+
+    Args:
+        chain: the chain (its kinematics and gravity are used).
+        q, qd, qdd: (n,) one state.
+        friction: append the friction columns.
+
+    Example:
+        >>> from lagrax.dynamics import planar_two_link, inverse_dynamics
+        >>> arm, q = planar_two_link(), jnp.array([0.3, -0.2])
+        >>> Y = regressor(arm, q, jnp.ones(2), jnp.zeros(2))
+        >>> tau = inverse_dynamics(arm, q, jnp.ones(2), jnp.zeros(2))
+        >>> print(bool(jnp.allclose(Y @ inertial_parameters(arm), tau)))
+        True
+    """
+    _check_chain(chain)
+    q, qd, qdd = (jnp.atleast_1d(jnp.asarray(x, chain.dtype)) for x in (q, qd, qdd))
+    if not q.shape == qd.shape == qdd.shape == (chain.n_dof,):
+        raise ValueError(
+            f"q, qd, qdd must each have shape ({chain.n_dof},), got {q.shape}, {qd.shape}, "
+            f"{qdd.shape}"
+        )
+    # one row of the chunked, batched regressor: shares its compilation with the datasets'
+    Y = _stacked(chain, q[None], qd[None], qdd[None])
+    if friction:
+        Y = jnp.concatenate([Y, _friction_columns(qd[None])], axis=1)
+    return Y
+
+
+@jax.jit
+def _regressors(chain, q, qd, qdd):
+    return jax.vmap(lambda a, b, c: _regressor(chain, a, b, c, False))(q, qd, qdd)
+
+
+def _stacked(chain, q, qd, qdd):
+    Y = chunked(functools.partial(_regressors, chain), q, qd, qdd)  # (N, n, 10 n)
+    return Y.reshape(-1, Y.shape[-1])
+
+
+def _friction_columns(qd):
+    # Built outside the jitted rigid-body part, so adding friction compiles nothing new.
+    N, n = qd.shape
+    eye = jnp.eye(n, dtype=qd.dtype)
+    cols = jnp.concatenate([eye * qd[:, None, :], eye * jnp.sign(qd)[:, None, :]], axis=2)
+    return cols.reshape(N * n, 2 * n)
+
+
+def stacked_regressor(chain: Chain, dataset: Dataset, *, friction: bool = False) -> jax.Array:
+    """W (N n, p): the regressors of all samples stacked, so that $W \\pi$ is `tau.reshape(-1)`."""
+    _check_chain(chain)
+    if dataset.n_dof != chain.n_dof:
+        raise ValueError(f"dataset has {dataset.n_dof} joints, the chain {chain.n_dof}")
+    W = _stacked(chain, dataset.q, dataset.qd, dataset.qdd)
+    if friction:
+        W = jnp.concatenate([W, _friction_columns(dataset.qd)], axis=1)
+    return W
+
+
+# --------------------------------------------------------------------------------------------
+# Identifiability and least squares
+# --------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class Identifiability:
+    """Which parameters the data determine (host-side numpy results of `identifiability`).
+
+    Attributes:
+        rank: r, the numerical rank of W.
+        independent: (r,) indices of the columns kept by the pivoted QR (the base columns).
+        dependent: (p - r,) the other column indices.
+        base: (r, p) K with $\\pi_b = K \\pi$: rows are the base parameters, each an independent
+            parameter plus a combination of dependent ones.
+        status: per parameter, "identifiable" (fixed by the data on its own), "combination"
+            (only in base combinations) or "unidentifiable" (no effect on the torques).
+        names: parameter names, (p,).
+        singular_values: (p,) of the column-scaled W, largest first.
+    """
+
+    rank: int
+    independent: np.ndarray
+    dependent: np.ndarray
+    base: np.ndarray
+    status: tuple[str, ...]
+    names: tuple[str, ...]
+    singular_values: np.ndarray
+
+    def base_names(self, digits: int = 4) -> tuple[str, ...]:
+        """Each base parameter as text, e.g. "link2.I_zz + 1 link2.m"."""
+        out = []
+        for row in self.base:
+            terms, lead = [], True
+            for j in np.flatnonzero(np.abs(row) > 1e-9):
+                c = row[j]
+                if lead and abs(c - 1.0) < 1e-12:
+                    terms.append(self.names[j])
+                else:
+                    terms.append(f"{'-' if c < 0 else '+'} {abs(c):.{digits}g} {self.names[j]}")
+                lead = False
+            out.append(" ".join(terms))
+        return tuple(out)
+
+    def table(self) -> str:
+        """A text table of the parameters' status."""
+        width = max(len(n) for n in self.names)
+        return "\n".join(f"{n:<{width}}  {s}" for n, s in zip(self.names, self.status, strict=True))
+
+
+def identifiability(W, names=None, *, tol: float = 1e-8) -> Identifiability:
+    """Rank, base parameters and per-parameter status of a stacked regressor.
+
+    Columns are scaled to unit norm first (so the rank test does not depend on units), then
+    QR with column pivoting $W P = Q R$; the rank r counts $|R_{kk}| > \\mathrm{tol}\\,|R_{00}|$.
+    With $P = [P_1, P_2]$ (independent, dependent) the base parameters are
+    $\\pi_b = P_1^T \\pi + R_{11}^{-1} R_{12} P_2^T \\pi$. A parameter is identifiable on its own
+    when the null space of W has no component along it.
+
+    Args:
+        W: (N n, p) stacked regressor (`stacked_regressor`).
+        names: (p,) parameter names (default "p0", "p1", ...).
+        tol: relative rank tolerance.
+    """
+    W = np.asarray(W, dtype=np.float64)
+    p = W.shape[1]
+    names = tuple(names) if names is not None else tuple(f"p{j}" for j in range(p))
+    if len(names) != p:
+        raise ValueError(f"need {p} names for the {p} columns of W, got {len(names)}")
+    norms = np.linalg.norm(W, axis=0)
+    scale = np.where(norms > 0, norms, 1.0)
+    Ws = W / scale
+    _, R, perm = scipy.linalg.qr(Ws, mode="economic", pivoting=True)
+    diag = np.abs(np.diag(R))
+    rank = int(np.sum(diag > tol * diag[0])) if diag.size and diag[0] > 0 else 0
+    independent, dependent = perm[:rank], perm[rank:]
+    # Back in unscaled units: pi_b = pi_ind + beta pi_dep, beta = D_ind R11^-1 R12 D_dep^-1.
+    beta = scipy.linalg.solve_triangular(R[:rank, :rank], R[:rank, rank:])
+    beta = beta / scale[independent][:, None] * scale[dependent][None, :]
+    K = np.zeros((rank, p))
+    K[np.arange(rank), independent] = 1.0
+    K[:, dependent] = beta
+    s = np.linalg.svd(Ws, compute_uv=False)
+    _, _, Vt = np.linalg.svd(Ws, full_matrices=True)
+    null = Vt[rank:].T  # (p, p - r) in scaled coordinates; same support as unscaled
+    status = []
+    for j in range(p):
+        if norms[j] <= tol * norms.max():
+            status.append("unidentifiable")
+        elif null.size == 0 or np.linalg.norm(null[j]) < np.sqrt(tol):
+            status.append("identifiable")
+        else:
+            status.append("combination")
+    return Identifiability(rank, independent, dependent, K, tuple(status), names, s)
+
+
+@dataclasses.dataclass(frozen=True)
+class LeastSquares:
+    """Result of `least_squares`.
+
+    Attributes:
+        pi: (p,) a full parameter vector reproducing the fit: the base solution, with the
+            unidentified directions taken from the prior (closest to it in the Euclidean norm).
+        base: (r,) the base parameters $\\hat\\pi_b$.
+        identifiability: the `Identifiability` of the data.
+        residual: () RMS torque residual.
+    """
+
+    pi: np.ndarray
+    base: np.ndarray
+    identifiability: Identifiability
+    residual: float
+
+
+def least_squares(
+    chain: Chain,
+    dataset: Dataset,
+    *,
+    friction: bool = False,
+    prior=None,
+    tol: float = 1e-8,
+    W=None,
+) -> LeastSquares:
+    """Ordinary least squares on the base parameters: $\\hat\\pi_b = \\arg\\min |W_b \\pi_b - T|^2$.
+
+    $W_b = W P_1$ (the independent columns) has full column rank, so $\\hat\\pi_b$ is unique.
+    A full vector is then $\\hat\\pi = \\pi_0 + K^+(\\hat\\pi_b - K \\pi_0)$ for a prior $\\pi_0$
+    (default 0): every such vector gives the same torques. Nothing constrains it to be physical.
+
+    Args:
+        chain: the chain (kinematics and gravity).
+        dataset: the samples.
+        friction: identify friction too (p = 12 n).
+        prior: (p,) $\\pi_0$ for the unidentified directions.
+        tol: rank tolerance (`identifiability`).
+        W: a precomputed `stacked_regressor(chain, dataset, friction=friction)`.
+    """
+    W = np.asarray(stacked_regressor(chain, dataset, friction=friction) if W is None else W)
+    T = np.asarray(dataset.tau).reshape(-1)
+    ident = identifiability(W, parameter_names(chain, friction=friction), tol=tol)
+    base, *_ = np.linalg.lstsq(W[:, ident.independent], T, rcond=None)
+    prior = np.zeros(W.shape[1]) if prior is None else np.asarray(prior, np.float64)
+    K = ident.base
+    pi = prior + np.linalg.pinv(K) @ (base - K @ prior)
+    residual = float(np.sqrt(np.mean((W @ pi - T) ** 2)))
+    return LeastSquares(pi, base, ident, residual)
+
+
+# --------------------------------------------------------------------------------------------
+# Physical consistency
+# --------------------------------------------------------------------------------------------
+
+
+def pseudo_inertia(pi_link) -> jax.Array:
+    """The 4x4 pseudo-inertia $J = [[\\tfrac12 \\mathrm{tr}(I) E - I, h], [h^T, m]]$ of one
+    link's $\\pi_i$ (10,); positive definite exactly for a physical body."""
+    pi_link = jnp.asarray(pi_link)
+    m, h = pi_link[0], pi_link[1:4]
+    I = pi_link[4:][jnp.array([[0, 1, 2], [1, 3, 4], [2, 4, 5]])]
+    S = 0.5 * jnp.trace(I) * jnp.eye(3, dtype=I.dtype) - I
+    return jnp.block([[S, h[:, None]], [h[None, :], m[None, None]]])
+
+
+def _from_pseudo_inertia(J):
+    S, h, m = J[:3, :3], J[:3, 3], J[3, 3]
+    I = jnp.trace(S) * jnp.eye(3, dtype=J.dtype) - S
+    return jnp.concatenate([m[None], h, jnp.stack([I[i, j] for i, j in _SYM])])
+
+
+def is_physical(pi, n_dof: int, *, margin: float = 0.0) -> np.ndarray:
+    """Per link, whether $J(\\pi_i) \\succ$ margin (the smallest eigenvalue exceeds it), (n,)."""
+    pi = np.asarray(pi)[: 10 * n_dof].reshape(n_dof, 10)
+    eig = np.array([np.linalg.eigvalsh(np.asarray(pseudo_inertia(p)))[0] for p in pi])
+    return eig > margin
+
+
+_TRIU = np.triu_indices(4)
+
+
+def _theta_to_pi(theta, n_dof: int):
+    """Log-Cholesky: per link 10 numbers fill U (upper triangular, diagonal exponentiated);
+    $J = U U^T$ is then positive definite for every theta."""
+
+    def one(t):
+        U = jnp.zeros((4, 4), t.dtype).at[_TRIU].set(t)
+        d = jnp.diagonal(U)
+        U = U - jnp.diag(d) + jnp.diag(jnp.exp(d))
+        return _from_pseudo_inertia(U @ U.T)
+
+    return jax.vmap(one)(theta[: 10 * n_dof].reshape(n_dof, 10)).reshape(-1)
+
+
+def _pi_to_theta(pi, n_dof: int, floor: float):
+    """Inverse of `_theta_to_pi` for a physical pi (a non-physical J is lifted to eigenvalues
+    >= floor first, so any starting guess maps to a nearby physical one)."""
+    out = []
+    flip = np.eye(4)[::-1]
+    for p in np.asarray(pi, np.float64)[: 10 * n_dof].reshape(n_dof, 10):
+        J = np.asarray(pseudo_inertia(p))
+        w, V = np.linalg.eigh(J)
+        J = (V * np.maximum(w, floor)) @ V.T
+        U = flip @ np.linalg.cholesky(flip @ J @ flip) @ flip  # upper: J = U U^T
+        U[np.diag_indices(4)] = np.log(np.diag(U))
+        out.append(U[_TRIU])
+    return np.concatenate(out)
+
+
+def _softplus_inv(x):
+    return np.log(np.expm1(np.maximum(x, 1e-12)))
+
+
+@dataclasses.dataclass(frozen=True)
+class ConsistentFit:
+    """Result of `fit_consistent`.
+
+    Attributes:
+        pi: (p,) the fitted parameters; every link's pseudo-inertia is positive definite.
+        theta: (p,) the unconstrained optimisation variables.
+        loss: (steps,) the objective per iteration.
+        chain: the chain with the fitted inertial parameters (validated by `make_chain`).
+        friction: the fitted `Friction`, or None.
+    """
+
+    pi: np.ndarray
+    theta: np.ndarray
+    loss: np.ndarray
+    chain: Chain
+    friction: Friction | None
+
+
+@functools.partial(jax.jit, static_argnames=("n_dof", "friction", "steps", "solver"))
+def _minimise(theta0, G, b, c, prior, weight, *, n_dof, friction, steps, solver):
+    def to_pi(theta):
+        pi = _theta_to_pi(theta, n_dof)
+        if friction:  # friction coefficients >= 0 through a softplus
+            pi = jnp.concatenate([pi, jax.nn.softplus(theta[10 * n_dof :])])
+        return pi
+
+    def loss(theta):
+        pi = to_pi(theta)
+        d = pi - prior
+        return pi @ G @ pi - 2.0 * b @ pi + c + weight * jnp.dot(d, d)
+
+    opt = optax.lbfgs() if solver == "lbfgs" else optax.adam(1e-2)
+    value_and_grad = optax.value_and_grad_from_state(loss)
+
+    def step(carry, _):
+        theta, state = carry
+        value, grad = value_and_grad(theta, state=state)
+        updates, state = opt.update(grad, state, theta, value=value, grad=grad, value_fn=loss)
+        return (optax.apply_updates(theta, updates), state), value
+
+    (theta, _), history = jax.lax.scan(step, (theta0, opt.init(theta0)), None, length=steps)
+    return theta, to_pi(theta), history
+
+
+def fit_consistent(
+    chain: Chain,
+    dataset: Dataset,
+    *,
+    init=None,
+    friction: bool = False,
+    prior=None,
+    prior_weight: float = 1e-8,
+    steps: int = 500,
+    solver: str = "lbfgs",
+    W=None,
+) -> ConsistentFit:
+    """Physically consistent identification: minimise the normalised torque loss over a
+    log-Cholesky parameterisation of each link's pseudo-inertia.
+
+    Loss: $\\frac{1}{N}\\sum_k |S^{-1}(Y_k \\pi(\\theta) - \\tau_k)|^2
+    + \\lambda |\\pi(\\theta) - \\pi_0|^2$ with $S = \\mathrm{diag}$ of the per-joint torque
+    standard deviations (so every joint counts alike) and a small pull $\\lambda$ to the prior
+    $\\pi_0$ that fixes the directions the data leave free. Because $\\tau = Y\\pi$ exactly, the
+    loss is a quadratic in $\\pi$ built once from the Gram matrix of the stacked regressor:
+    this is the inverse-dynamics loss, at a cost independent of N per iteration.
+
+    Args:
+        chain: the chain (kinematics and gravity; its inertial parameters are the default
+            initial guess).
+        dataset: the samples.
+        init: (p,) initial parameters (default the chain's own, with friction 0.01);
+            a non-physical guess is lifted to the nearest physical one.
+        friction: fit viscous and Coulomb friction too (kept >= 0 by a softplus).
+        prior: (p,) $\\pi_0$ (default `init`).
+        prior_weight: $\\lambda$, relative to the normalised loss.
+        steps: optimiser iterations.
+        solver: "lbfgs" (optax.lbfgs with a zoom line search; default) or "adam".
+        W: a precomputed stacked regressor.
+
+    Raises:
+        ValueError: for an unknown solver or an init of the wrong length.
+    """
+    _check_chain(chain)
+    if solver not in ("lbfgs", "adam"):
+        raise ValueError(f"solver must be 'lbfgs' or 'adam', got {solver!r}")
+    n = chain.n_dof
+    p = 12 * n if friction else 10 * n
+    if init is None:
+        init = np.asarray(inertial_parameters(chain))
+        if friction:
+            init = np.concatenate([init, np.full(2 * n, 0.01)])
+    init = np.asarray(init, np.float64)
+    if init.shape != (p,):
+        raise ValueError(f"init must have shape ({p},), got {init.shape}")
+    prior = init if prior is None else np.asarray(prior, np.float64)
+    W = stacked_regressor(chain, dataset, friction=friction) if W is None else jnp.asarray(W)
+    tau = dataset.tau
+    s = jnp.std(tau, axis=0) + 1e-12
+    Ws = (W.reshape(dataset.n_samples, n, p) / s[None, :, None]).reshape(-1, p)
+    Ts = (tau / s).reshape(-1)
+    N = dataset.n_samples
+    G, b, c = Ws.T @ Ws / N, Ws.T @ Ts / N, Ts @ Ts / N
+    floor = 1e-6 * max(float(np.abs(init[: 10 * n]).max()), 1.0)
+    theta0 = _pi_to_theta(init, n, floor)
+    if friction:
+        theta0 = np.concatenate([theta0, _softplus_inv(init[10 * n :])])
+    dtype = W.dtype
+    theta, pi, history = _minimise(
+        jnp.asarray(theta0, dtype),
+        G,
+        b,
+        c,
+        jnp.asarray(prior, dtype),
+        jnp.asarray(prior_weight, dtype),
+        n_dof=n,
+        friction=friction,
+        steps=steps,
+        solver=solver,
+    )
+    pi = np.asarray(pi)
+    fitted = with_inertial_parameters(chain, jnp.asarray(pi[: 10 * n], chain.dtype), validate=True)
+    fr = Friction(jnp.asarray(pi[10 * n : 11 * n]), jnp.asarray(pi[11 * n :])) if friction else None
+    return ConsistentFit(pi, np.asarray(theta), np.asarray(history), fitted, fr)
+
+
+# --------------------------------------------------------------------------------------------
+# Evaluation
+# --------------------------------------------------------------------------------------------
+
+
+def predict_torque(chain: Chain, pi, dataset: Dataset, *, friction: bool = False) -> jax.Array:
+    """$\\hat\\tau_k = Y_k \\pi$ for every sample, (N, n)."""
+    W = stacked_regressor(chain, dataset, friction=friction)
+    return (W @ jnp.asarray(pi, W.dtype)).reshape(dataset.n_samples, dataset.n_dof)
+
+
+def torque_nmse(tau_pred, tau_true) -> jax.Array:
+    """Normalised mean squared error per joint, (n,):
+    $\\mathrm{nMSE}_j = \\mathrm{mean}_k (\\hat\\tau_{kj} - \\tau_{kj})^2
+    / \\mathrm{var}_k(\\tau_{kj})$
+    (0 is perfect, 1 is as good as predicting the mean)."""
+    tau_pred, tau_true = jnp.asarray(tau_pred), jnp.asarray(tau_true)
+    if tau_pred.shape != tau_true.shape or tau_true.ndim != 2:
+        raise ValueError(
+            f"need two (N, n) arrays of one shape, got {tau_pred.shape} and {tau_true.shape}"
+        )
+    return jnp.mean((tau_pred - tau_true) ** 2, axis=0) / jnp.var(tau_true, axis=0)

@@ -1,0 +1,250 @@
+"""Identification: data, the autodiff regressor, base parameters, least squares (lagrax and MJX
+data), the physically consistent fit, friction, and numerical differentiation.
+
+One chain structure throughout (the shipped planar_3link: three uniform rods), so the regressor,
+the inverse dynamics and the L-BFGS fit compile once for the whole module.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from lagrax.dynamics import load_model, mjx_model
+from lagrax.optimize import (
+    Friction,
+    add_noise,
+    differentiate,
+    exciting_trajectory,
+    fit_consistent,
+    from_inverse_dynamics,
+    from_mjx,
+    from_trajectory,
+    inertial_parameters,
+    is_physical,
+    least_squares,
+    load_dataset,
+    make_dataset,
+    predict_torque,
+    pseudo_inertia,
+    regressor,
+    save_dataset,
+    stacked_regressor,
+    torque_nmse,
+    with_inertial_parameters,
+)
+
+
+@pytest.fixture(scope="module")
+def arm():
+    return load_model("planar_3link")
+
+
+@pytest.fixture(scope="module")
+def pi_true(arm):
+    return np.asarray(inertial_parameters(arm))
+
+
+@pytest.fixture(scope="module")
+def train(arm):
+    ex = exciting_trajectory(3, seed=0, frequency=0.5)
+    return from_inverse_dynamics(arm, ex, duration=2.0, dt=1e-2)
+
+
+@pytest.fixture(scope="module")
+def held_out(arm):
+    ex = exciting_trajectory(3, seed=9, frequency=0.5)
+    return from_inverse_dynamics(arm, ex, duration=2.0, dt=1e-2)
+
+
+@pytest.fixture(scope="module")
+def W(arm, train):
+    return np.asarray(stacked_regressor(arm, train))
+
+
+def _base_error(ls, pi_true):
+    """Largest error of the identified base parameters, relative to the largest true one."""
+    true = ls.identifiability.base @ pi_true
+    return np.max(np.abs(ls.base - true)) / np.max(np.abs(true))
+
+
+def test_parameters_round_trip(arm, pi_true):
+    back = with_inertial_parameters(arm, pi_true, validate=True)
+    np.testing.assert_allclose(back.mass, arm.mass, rtol=1e-14)
+    np.testing.assert_allclose(back.com, arm.com, atol=1e-14)
+    np.testing.assert_allclose(back.inertia, arm.inertia, atol=1e-14)
+    # the rods' pseudo-inertias are positive definite (barely: thin rods)
+    assert is_physical(pi_true, 3).all()
+    with pytest.raises(ValueError, match=r"pi must have shape \(30,\)"):
+        with_inertial_parameters(arm, np.ones(29))
+
+
+def test_regressor_reproduces_tau(W, train, pi_true):
+    tau = train.tau.reshape(-1)
+    assert np.max(np.abs(W @ pi_true - tau)) <= 1e-12 * np.max(np.abs(tau))
+
+
+def test_tau_is_linear_in_pi(arm, pi_true, train, W):
+    """The regressor is the same at any parameters, and tau(a p1 + b p2) = a tau(p1) + b tau(p2)
+    through the pi -> Chain map (same shapes as the fixtures, so nothing recompiles)."""
+    rng = np.random.default_rng(1)
+    p2 = pi_true * rng.uniform(0.5, 1.5, size=30)
+    W2 = stacked_regressor(with_inertial_parameters(arm, p2), train)
+    np.testing.assert_allclose(W2, W, rtol=0, atol=1e-10)
+    ex = exciting_trajectory(3, seed=0, frequency=0.5)
+
+    def tau(p):
+        chain = with_inertial_parameters(arm, jnp.asarray(p))
+        return from_inverse_dynamics(chain, ex, duration=2.0, dt=1e-2).tau
+
+    mix = 0.3 * pi_true + 0.7 * p2
+    np.testing.assert_allclose(tau(mix), 0.3 * train.tau + 0.7 * tau(p2), atol=1e-10)
+    np.testing.assert_allclose((W @ p2).reshape(-1, 3), tau(p2), atol=1e-10)
+
+
+def test_single_state_regressor(arm, pi_true, train):
+    q, qd, qdd, tau = train.q[7], train.qd[7], train.qdd[7], train.tau[7]
+    Y = regressor(arm, q, qd, qdd, friction=True)
+    assert Y.shape == (3, 36)
+    np.testing.assert_allclose(Y[:, :30] @ pi_true, tau, atol=1e-12)
+    np.testing.assert_allclose(Y[:, 30:33], np.diag(qd))
+    np.testing.assert_allclose(Y[:, 33:], np.diag(np.sign(qd)))
+    with pytest.raises(ValueError, match=r"must each have shape \(3,\)"):
+        regressor(arm, q[:2], qd, qdd)
+
+
+def test_base_parameters_of_planar_chain(arm, train, W):
+    """A planar 3R chain has 3 base parameters per link (ZZR, MXR, MY: Khalil and Dombre)."""
+    ls = least_squares(arm, train, W=W)
+    ident = ls.identifiability
+    assert ident.rank == 9
+    status = dict(zip(ident.names, ident.status, strict=True))
+    for link in arm.names:  # out of plane: never acts on joints about z
+        for p in ("mc_z", "I_xz", "I_yz", "I_xy"):
+            assert status[f"{link}.{p}"] == "unidentifiable"
+    assert status["link3.mc_y"] == "identifiable"
+    assert status["link1.m"] == "unidentifiable"  # at the origin, on joint 1's axis
+    assert status["link2.m"] == "combination"
+    assert len(ident.base_names()) == 9
+
+
+def test_least_squares_lagrax_noise_free(arm, train, W, pi_true, held_out):
+    ls = least_squares(arm, train, W=W)
+    assert _base_error(ls, pi_true) < 1e-6
+    assert ls.residual < 1e-10
+    nmse = torque_nmse(predict_torque(arm, ls.pi, held_out), held_out.tau)
+    assert np.all(nmse < 1e-12)
+
+
+def test_least_squares_mjx_noise_free(arm, pi_true):
+    """MJX's Euler rollout under a PD loop: the velocity differences are its accelerations."""
+    _, m = mjx_model(arm)
+    ex = exciting_trajectory(3, seed=3, frequency=0.5)
+    ds, out = from_mjx(m, ex, duration=1.0, dt=1e-3, kp=50.0, kd=5.0)
+    assert ds.n_samples == 1000 and bool(out.finite)
+    ls = least_squares(arm, ds)
+    assert ls.identifiability.rank == 9
+    assert _base_error(ls, pi_true) < 1e-6
+
+
+def test_consistent_fit_noise_free(arm, train, W, pi_true):
+    fit = fit_consistent(arm, train, init=1.3 * pi_true, W=W, prior_weight=0.0, steps=300)
+    ls = least_squares(arm, train, W=W)
+    K = ls.identifiability.base
+    assert np.max(np.abs(K @ fit.pi - K @ pi_true)) < 1e-5 * np.max(np.abs(K @ pi_true))
+    assert is_physical(fit.pi, 3).all()
+    assert fit.loss[-1] < 1e-10 * fit.loss[0]
+
+
+def test_least_squares_goes_non_physical_where_consistent_fit_does_not(arm, pi_true, held_out):
+    """Poor excitation (0.1 rad, two harmonics, 1 s) and torque noise 0.2 N m. Least squares,
+    even given the true parameters for every direction the data leave free, returns links whose
+    pseudo-inertia is indefinite; the log-Cholesky fit stays physical and predicts held-out
+    torques better."""
+    ex = exciting_trajectory(3, seed=0, frequency=0.5, amplitude=0.1, harmonics=2)
+    clean = from_inverse_dynamics(arm, ex, duration=1.0, dt=1e-2)
+    noisy = add_noise(clean, jax.random.key(0), tau=0.2)
+    W = stacked_regressor(arm, noisy)
+    ls = least_squares(arm, noisy, W=W, prior=pi_true)
+    fit = fit_consistent(arm, noisy, init=pi_true, W=W, steps=300, prior_weight=1e-4)
+    assert not is_physical(ls.pi, 3).any()
+    eig = [np.linalg.eigvalsh(np.asarray(pseudo_inertia(p)))[0] for p in ls.pi.reshape(3, 10)]
+    assert min(eig) < -1e-3
+    assert is_physical(fit.pi, 3).all()
+    assert np.all(np.linalg.eigvalsh(np.asarray(fit.chain.inertia)) >= 0)
+    nmse_ls = torque_nmse(predict_torque(arm, ls.pi, held_out), held_out.tau)
+    nmse_fit = torque_nmse(predict_torque(arm, fit.pi, held_out), held_out.tau)
+    assert np.all(nmse_fit < nmse_ls)
+
+
+def test_noisy_positions_differentiated(arm, pi_true):
+    """1 mrad noise on q at 1 kHz, qd and qdd by Savitzky-Golay: held-out torque nMSE < 1 %."""
+    ex = exciting_trajectory(3, seed=4, frequency=0.5)
+    clean = from_inverse_dynamics(arm, ex, duration=4.0, dt=1e-3)
+    q_meas = clean.q + 1e-3 * jax.random.normal(jax.random.key(1), clean.q.shape)
+    ds = from_trajectory(q_meas, clean.tau, dt=1e-3, window=101, order=3)
+    assert ds.n_samples == clean.n_samples - 100
+    ls = least_squares(arm, ds[::4])
+    held = from_inverse_dynamics(arm, exciting_trajectory(3, seed=5, frequency=0.5), duration=2.0)
+    nmse = torque_nmse(predict_torque(arm, ls.pi, held[::10]), held.tau[::10])
+    assert np.all(nmse < 1e-2), nmse
+
+
+def test_friction_identified(arm, train, W, pi_true):
+    friction = Friction(jnp.array([0.5, 0.3, 0.1]), jnp.array([1.0, 0.4, 0.2]))
+    ex = exciting_trajectory(3, seed=0, frequency=0.5)
+    ds = from_inverse_dynamics(arm, ex, duration=2.0, dt=1e-2, friction=friction)
+    ls = least_squares(arm, ds, friction=True)
+    ident = ls.identifiability
+    assert ident.rank == 15
+    status = dict(zip(ident.names, ident.status, strict=True))
+    assert all(status[f"{link}.{k}"] == "identifiable" for link in arm.names for k in ("fv", "fc"))
+    np.testing.assert_allclose(ls.pi[30:33], friction.viscous, rtol=1e-8)
+    np.testing.assert_allclose(ls.pi[33:], friction.coulomb, rtol=1e-8)
+    assert _base_error(ls, np.concatenate([pi_true, friction.viscous, friction.coulomb])) < 1e-6
+
+
+def test_excitation_derivatives_and_swing():
+    ex = exciting_trajectory(2, seed=2, frequency=0.3, amplitude=0.7, offset=[0.1, -0.2])
+    t = jnp.asarray(1.234)
+    ref, (dq, dqd) = jax.jvp(lambda t: tuple(ex(t)[:2]), (t,), (jnp.ones(()),))
+    np.testing.assert_allclose(dq, ex(t).qd, atol=1e-12)
+    np.testing.assert_allclose(dqd, ex(t).qdd, atol=1e-12)
+    q = jax.vmap(ex)(jnp.linspace(0.0, ex.period, 2001)).q
+    assert np.all(np.abs(q - ex.offset).max(axis=0) <= 0.7 + 1e-12)
+    np.testing.assert_allclose(ex(0.0).q, ex(ex.period).q, atol=1e-12)  # periodic
+    with pytest.raises(ValueError, match="frequency and amplitude must be positive"):
+        exciting_trajectory(2, amplitude=0.0)
+
+
+def test_differentiate_is_exact_on_polynomials():
+    t = np.arange(50) * 0.01
+    q = np.stack([1 + 2 * t - 3 * t**2, 0.5 * t**3 - t], axis=1)
+    qd_true = np.stack([2 - 6 * t, 1.5 * t**2 - 1], axis=1)
+    qdd_true = np.stack([-6 + 0 * t, 3 * t], axis=1)
+    _, qd, qdd, valid = differentiate(q, 0.01, method="savgol", window=7, order=3)
+    np.testing.assert_allclose(qd, qd_true[valid], atol=1e-9)
+    np.testing.assert_allclose(qdd, qdd_true[valid], atol=1e-7)
+    _, qd, qdd, valid = differentiate(q[:, :1], 0.01, method="central")
+    np.testing.assert_allclose(qd, qd_true[valid, :1], atol=1e-9)
+    np.testing.assert_allclose(qdd, qdd_true[valid, :1], atol=1e-7)
+    with pytest.raises(ValueError, match="odd window"):
+        differentiate(q, 0.01, window=8)
+    with pytest.raises(ValueError, match="'central' or 'savgol'"):
+        differentiate(q, 0.01, method="spline")
+
+
+def test_dataset_io_and_errors(tmp_path, train):
+    path = tmp_path / "data.npz"
+    save_dataset(path, train)
+    back = load_dataset(path)
+    np.testing.assert_array_equal(back.tau, train.tau)
+    np.savez(tmp_path / "q_only.npz", q=np.asarray(train.q), tau=np.asarray(train.tau))
+    with pytest.raises(ValueError, match="give the sample times"):
+        load_dataset(tmp_path / "q_only.npz")
+    short = load_dataset(tmp_path / "q_only.npz", dt=1e-2, window=5)
+    assert short.n_samples == train.n_samples - 4
+    with pytest.raises(ValueError, match=r"Dataset.tau has shape \(3, 2\); expected \(3, 3\)"):
+        make_dataset(np.zeros((3, 3)), np.zeros((3, 3)), np.zeros((3, 3)), np.zeros((3, 2)))
+    with pytest.raises(ValueError, match="non-finite"):
+        make_dataset(*(np.full((2, 2), np.nan),) * 4)
