@@ -159,3 +159,28 @@ __all__ += [
     "torque_nmse",
     "with_inertial_parameters",
 ]
+
+# The learned Lagrangian (learned.py): Deep Lagrangian Networks and an unstructured baseline.
+from lagrax.optimize.learned import (  # noqa: E402
+    DELAN_EPS,
+    delan_lagrangian,
+    delan_system,
+    fit_torque_model,
+    init_delan,
+    init_mlp,
+    mlp,
+    mlp_torque,
+    predict_delan,
+)
+
+__all__ += [
+    "DELAN_EPS",
+    "delan_lagrangian",
+    "delan_system",
+    "fit_torque_model",
+    "init_delan",
+    "init_mlp",
+    "mlp",
+    "mlp_torque",
+    "predict_delan",
+]
