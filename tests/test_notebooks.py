@@ -3,8 +3,7 @@
 Each `notebooks/*.ipynb` becomes one test, so a new notebook is picked up without editing this
 file. A notebook is executed by nbclient in a fresh IPython kernel, with the notebooks folder
 as its working directory, matplotlib's non-interactive Agg backend (no display is needed) and
-`XLA_FLAGS=--xla_cpu_use_fusion_emitters=false` (MJX on CPU is 10-100x slower without it, see
-MJX-NOTES). Notebooks check their own claims with `assert`, so a failed check fails the test.
+the test suite's XLA_FLAGS (conftest.py: MJX's CPU flag and a cheaper compile). Notebooks check their own claims with `assert`, so a failed check fails the test.
 """
 
 import os
@@ -22,7 +21,7 @@ ROOT = Path(__file__).resolve().parents[1]
 NOTEBOOK_DIR = ROOT / "notebooks"
 NOTEBOOKS = sorted(NOTEBOOK_DIR.glob("*.ipynb"))
 CELL_TIMEOUT_S = 300  # generous: a notebook is meant to run in well under a minute in total
-KERNEL_ENV = {"MPLBACKEND": "Agg", "XLA_FLAGS": "--xla_cpu_use_fusion_emitters=false"}
+KERNEL_ENV = {"MPLBACKEND": "Agg", "XLA_FLAGS": os.environ["XLA_FLAGS"]}  # set by conftest.py
 
 
 def _kernel_manager() -> KernelManager:
