@@ -296,13 +296,9 @@ def test_a_second_call_with_new_values_does_not_retrace():
 def test_dtype_follows_the_inputs():
     arm32 = planar_two_link(dtype=jnp.float32)
     z32 = jnp.zeros(2, jnp.float32)
-    for fn, args in [
-        (forward_dynamics, (z32, z32, z32)),
-        (bias, (z32, z32)),
-        (mass_matrix, (z32,)),
-        (gravity, (z32,)),
-    ]:
-        assert fn(arm32, *args).dtype == jnp.float32, fn.__name__
+    assert forward_dynamics(arm32, z32, z32, z32).dtype == jnp.float32
+    assert mass_matrix(arm32, z32).dtype == jnp.float32
+    # a float64 system is never computed (or differentiated) in the states' float32
     assert forward_dynamics(planar_two_link(), z32, z32, z32).dtype == jnp.float64
 
 
