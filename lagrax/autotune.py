@@ -151,8 +151,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--w-saturation", type=float, default=1e-2, help="(default 0.01)")
     g.add_argument("--w-overshoot", type=float, default=1.0, help="per rad^2 (default 1)")
     g = parser.add_argument_group("tuner")
-    g.add_argument("--iters", type=int, default=30, help="optimiser steps (default 30)")
-    g.add_argument("--lr", type=float, default=0.1, help="learning rate, log-gain units (0.1)")
+    g.add_argument("--iters", type=int, default=40, help="optimiser steps (default 40)")
+    g.add_argument("--lr", type=float, default=0.25, help="learning rate, log-gain units (0.25)")
     g.add_argument("--starts", type=int, default=2, help="starts tuned at once (default 2)")
     g.add_argument("--patience", type=int, default=10, help="early stopping (default 10)")
     g.add_argument("--clip", type=float, default=1.0, help="gradient global-norm clip (1)")
@@ -733,6 +733,7 @@ def _result(args, problem, tuned, relay, search, sections, order, mjx, info: dic
             "iterations": tuned.iterations,
             "reason": tuned.reason,
             "best_start": tuned.start,
+            "at_bound": tuned.at_bound,
             "seconds": tuned.seconds,
         },
         "gains": tuned.gains,
@@ -1005,6 +1006,10 @@ def _print_table(result, order, names) -> None:
         print(f"MJX transfer ratio (MJX cost / lagrax cost, tuned): {'; '.join(parts)}")
     if result.get("interrupted"):
         print("interrupted: the best gains found so far were kept")
-    g = result["gains"]
+    g, at = result["gains"], result["tuner"]["at_bound"]
+    mark = {-1: " (lower bound)", 0: "", 1: " (upper bound)"}
     for k in ("kp", "ki", "kd"):
-        print(f"tuned {k}: " + ", ".join(f"{names[j]} {g[k][j]:.4g}" for j in range(len(names))))
+        cells = [f"{names[j]} {g[k][j]:.4g}{mark[at[k][j]]}" for j in range(len(names))]
+        print(f"tuned {k}: " + ", ".join(cells))
+    if any(v for k in at for v in at[k]):
+        print("gains on a bound of the box: --bounds widens it (a factor around the start)")

@@ -670,7 +670,12 @@ def _diverged(aux, S):
 
 
 def _tree_where(pred, a, b):
-    return jax.tree_util.tree_map(lambda x, y: jnp.where(pred, x, y), a, b)
+    """`where(pred, a, b)` leaf by leaf, pred (S,) selecting along each leaf's leading axis."""
+
+    def sel(x, y):
+        return jnp.where(jnp.reshape(pred, pred.shape + (1,) * (jnp.ndim(x) - pred.ndim)), x, y)
+
+    return jax.tree_util.tree_map(sel, a, b)
 
 
 def _value_and_grad_impl(fun, theta, args):
@@ -1040,6 +1045,9 @@ class TuneResult(NamedTuple):
         simulations: rollouts run: (iterations + 1) S B.
         reason: why it stopped (see `minimize`).
         seconds: wall time, s.
+        at_bound: {"kp", "ki", "kd"}: (n,) -1 / +1 where the tuned gain sits on its lower /
+            upper bound (to within 1e-6 in log), 0 inside the box: a gain on a bound asks for a
+            wider box.
     """
 
     gains: dict
@@ -1052,6 +1060,7 @@ class TuneResult(NamedTuple):
     simulations: int
     reason: str
     seconds: float
+    at_bound: dict
 
 
 def tune_gains(
@@ -1151,6 +1160,11 @@ def tune_gains(
         row["gains"].update({k: np.exp(v) for k, v in row["theta"].items()})
     gains = {k: np.asarray(v) for k, v in fixed.items()}
     gains.update({k: np.exp(v) for k, v in res.theta.items()})
+    at_bound = {k: np.zeros(n, int) for k in GAINS}
+    for k, v in res.theta.items():
+        at_bound[k] = np.where(v >= np.asarray(log_hi[k]) - 1e-6, 1, 0) - np.where(
+            v <= np.asarray(log_lo[k]) + 1e-6, 1, 0
+        )
     return TuneResult(
         gains={k: gains[k] for k in GAINS},
         cost=res.loss,
@@ -1162,6 +1176,7 @@ def tune_gains(
         simulations=res.evaluations * problem.batch,
         reason=res.reason,
         seconds=res.seconds,
+        at_bound=at_bound,
     )
 
 

@@ -64,6 +64,19 @@ def test_non_finite_steps_are_rejected_and_survived(fun):
     assert res.history[after_rejection[0]]["lr"][0] == pytest.approx(0.2)
 
 
+def test_starts_are_independent():
+    # vmap over S = 3 starts of a 2-vector equals three separate runs (one of them hitting the
+    # NaN region early): per-start acceptance, learning rates and bests never mix.
+    x0 = jnp.array([[0.0, 0.3], [1.4, 1.5], [-3.0, 1.0]])
+    together = minimize(_nan_loss, {"x": x0}, iters=15, lr=0.3, patience=15)
+    for s in range(3):
+        alone = minimize(_nan_loss, {"x": x0[s : s + 1]}, iters=15, lr=0.3, patience=15)
+        np.testing.assert_allclose(together.best_loss[s], alone.best_loss[0], rtol=1e-12)
+        for a, b in zip(together.history, alone.history, strict=True):
+            np.testing.assert_array_equal(a["accepted"][s], b["accepted"][0])
+            np.testing.assert_allclose(a["theta"]["x"][s], b["theta"]["x"][0], rtol=1e-12)
+
+
 def test_minimize_interrupt_keeps_the_best():
     def stop(row):
         if row["iteration"] == 3:

@@ -1,0 +1,248 @@
+"""Benchmark of `lagrax autotune`'s claims (issue 5), printed as a markdown report.
+
+1. Two-link default (`lagrax autotune` with no options), 5 seeds (noise keys, starts, search
+   samples): the tuned cost against the best of random search given 6x the tuner's simulations
+   (same cost, same box, same scenarios), and the tuned RMSE against the bandwidth rule's
+   (the tuner's start, w = 10 rad/s), plus the best bandwidth rule in hindsight (w swept).
+2. Robust tuning: payload U(0, 2) kg on 8 scenarios, 5 ms delay (5 cycles), noise, CVaR_0.25:
+   worst-payload RMSE against the mean on a held-out grid of 9 payloads 0..2 kg (and the same
+   for gains tuned on the nominal plant), and the MJX transfer ratio (same step, 5x finer step,
+   RK4) of the robust gains.
+3. The 6-joint arm (18 gains): RMSE reduction from the rule's gains in 20 iterations.
+
+Run: `python benchmarks/bench_autotune.py [--seeds 5] [--out benchmarks/RESULTS-autotune.md]`.
+Timings include compilation and depend on the machine's load (the sandbox is shared).
+"""
+
+import os
+
+os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
+
+import argparse  # noqa: E402
+import platform  # noqa: E402
+import time  # noqa: E402
+
+import jax  # noqa: E402
+
+jax.config.update("jax_enable_x64", True)
+
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from lagrax import autotune  # noqa: E402
+from lagrax import optimize as opt  # noqa: E402
+
+
+def build(argv):
+    parser = argparse.ArgumentParser()
+    autotune.add_arguments(parser)
+    args = parser.parse_args(argv)
+    problem, info = autotune.build(args)
+    return args, problem, info
+
+
+def rmse(traj):
+    """(C, B) RMSE over time and joints of a (C, B, ...) trajectory batch."""
+    e = np.asarray(traj.q_ref) - np.asarray(traj.q)
+    return np.sqrt(np.mean(e**2, axis=(-2, -1)))
+
+
+def tune(args, problem, info, iters=None, seed=None):
+    init = {k: jnp.asarray(v) for k, v in info["init"].items()}
+    lo, hi = opt.gain_bounds(init, args.bounds)
+    res = opt.tune_gains(
+        problem,
+        init=init,
+        lower=lo,
+        upper=hi,
+        starts=args.starts,
+        seed=args.seed if seed is None else seed,
+        iters=args.iters if iters is None else iters,
+        lr=args.lr,
+        clip=args.clip,
+        patience=args.patience,
+    )
+    return res, lo, hi
+
+
+def stack(*gain_sets):
+    return {k: np.stack([np.asarray(g[k]) for g in gain_sets]) for k in opt.GAINS}
+
+
+def two_link(seeds, lines):
+    lines += [
+        "## 1. Two-link default: tuner vs random search (6x simulations) and the bandwidth rule",
+        "",
+        "`lagrax autotune` defaults: quintic 0 -> (0.5, -0.3) rad in 0.6 s, 1000 cycles of 1 ms, "
+        "Euler, float64, torque limits 2|G(q0)| + 10 diag M(q0) = (109, 30) N m, noise 1e-4 rad, "
+        "1 cycle delay, 2 noise scenarios, MSE + 1e-13 torque rate + 0.01 saturation + 1 "
+        "overshoot; tuner: 2 starts, 40 iterations, Adam lr 0.25 on log-gains in [rule/10, "
+        "rule x 10]; random search log-uniform in the same box.",
+        "",
+        "| seed | tuned cost | random search best (6x sims) | cost ratio tuned/search | "
+        "tuner sims | search sims | rule RMSE | tuned RMSE | RMSE ratio rule/tuned | "
+        "best rule in hindsight RMSE (w) | tuner s | search s |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    ratios, rmse_ratios = [], []
+    sweep_w = np.array([5.0, 10.0, 15.0, 20.0, 25.0, 30.0, 40.0, 60.0])
+    for seed in seeds:
+        args, problem, info = build(["--seed", str(seed)])
+        t0 = time.perf_counter()
+        res, lo, hi = tune(args, problem, info)
+        t_tune = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        search = opt.random_search(
+            problem, budget=6 * res.simulations, lower=lo, upper=hi, seed=seed + 1, chunk=8
+        )
+        t_search = time.perf_counter() - t0
+        rules = [
+            {
+                k: np.asarray(v)
+                for k, v in opt.rule_gains(problem.system, problem.q0, bandwidth=w).items()
+            }
+            for w in sweep_w
+        ]
+        ev = opt.evaluate(problem, stack(info["rule"], res.gains, *rules), chunk=8)
+        r = rmse(ev.trajectory).mean(axis=1)  # mean over the scenarios
+        rule_rmse, tuned_rmse, sweep = r[0], r[1], r[2:]
+        best = int(np.argmin(sweep))
+        ratio = res.cost / search.cost
+        ratios.append(ratio)
+        rmse_ratios.append(rule_rmse / tuned_rmse)
+        lines.append(
+            f"| {seed} | {res.cost:.4g} | {search.cost:.4g} | {ratio:.3f} | {res.simulations} | "
+            f"{search.simulations} | {rule_rmse:.4g} | {tuned_rmse:.4g} | "
+            f"{rule_rmse / tuned_rmse:.2f} | {sweep[best]:.4g} ({sweep_w[best]:g}) | "
+            f"{t_tune:.0f} | {t_search:.0f} |"
+        )
+        print(lines[-1], flush=True)
+    ratios, rmse_ratios = np.array(ratios), np.array(rmse_ratios)
+    lines += [
+        "",
+        f"Cost ratio tuned / best random search: mean {ratios.mean():.3f}, worst "
+        f"{ratios.max():.3f} (claim: <= 0.70, i.e. at least 30% below) -> "
+        f"{'met' if ratios.max() <= 0.7 else 'NOT met'} on {len(seeds)} seeds.",
+        f"RMSE ratio bandwidth rule / tuned: mean {rmse_ratios.mean():.2f}, worst "
+        f"{rmse_ratios.min():.2f} (claim: >= 2) -> "
+        f"{'met' if rmse_ratios.min() >= 2 else 'NOT met'}.",
+        "",
+    ]
+    return ratios, rmse_ratios
+
+
+def robust(lines):
+    base = ["--delay", "5", "--batch", "8", "--randomize", "payload=0:2"]
+    args, problem, info = build([*base, "--robust", "cvar:0.25"])
+    _, ideal_problem, ideal_info = build(["--delay", "5", "--batch", "2"])  # nominal plant
+    t0 = time.perf_counter()
+    res, _, _ = tune(args, problem, info)
+    t_robust = time.perf_counter() - t0
+    ideal, _, _ = tune(args, ideal_problem, ideal_info)
+    grid = np.linspace(0.0, 2.0, 9)
+    held_out = problem.replace(
+        scenarios=opt.make_scenarios(problem.n_dof, len(grid), payloads=grid, seed=100),
+        robust="mean",
+    )
+    ev = opt.evaluate(held_out, stack(info["rule"], ideal.gains, res.gains), chunk=3)
+    r = rmse(ev.trajectory)  # (3, 9)
+    t0 = time.perf_counter()
+    mjx = opt.validate_mjx(problem, stack(res.gains), [res.cost])
+    t_mjx = time.perf_counter() - t0
+    lines += [
+        "## 2. Robust tuning: payload 0-2 kg, 5 ms delay, noise",
+        "",
+        "Tuned on 8 scenarios with payload ~ U(0, 2) kg at the tip, a 5-cycle (5 ms) delay and "
+        "1e-4 rad noise, CVaR_0.25 of the scenario costs; evaluated on a held-out grid of 9 "
+        "payloads 0, 0.25, ..., 2 kg (new noise keys). 'Nominal' gains are tuned the same way "
+        "on the nominal plant only (2 noise scenarios, same delay).",
+        "",
+        "| gains | RMSE per payload (0 .. 2 kg), rad | mean | worst | worst / mean |",
+        "|---|---|---|---|---|",
+    ]
+    for name, row in zip(("bandwidth rule", "tuned on nominal", "robust (CVaR)"), r, strict=True):
+        lines.append(
+            f"| {name} | {' '.join(f'{x:.3g}' for x in row)} | {row.mean():.4g} | "
+            f"{row.max():.4g} | {row.max() / row.mean():.3f} |"
+        )
+    worst_over_mean = r[2].max() / r[2].mean()
+    lines += [
+        "",
+        f"Robust gains: worst-payload RMSE / mean = {worst_over_mean:.3f} (claim: <= 1.5) -> "
+        f"{'met' if worst_over_mean <= 1.5 else 'NOT met'}. Tuning took {t_robust:.0f} s "
+        f"({res.iterations} iterations, {res.simulations} simulations).",
+        "",
+        "MJX replay of the robust gains on the 8 training scenarios (cost J_MJX / J_lagrax):",
+        "",
+        "| replay | integrator | physics step | MJX cost | transfer ratio |",
+        "|---|---|---|---|---|",
+    ]
+    for name, rep in zip(("same", "fine", "other"), mjx["replays"], strict=True):
+        lines.append(
+            f"| {name} | {rep['integrator']} | {rep['timestep'] * 1e3:g} ms | "
+            f"{rep['cost'][0]:.4g} | {rep['ratio'][0]:.4f} |"
+        )
+    tr = float(mjx["transfer_ratio"][0])
+    lines += [
+        "",
+        f"lagrax cost {res.cost:.4g}; largest transfer ratio {tr:.4f} (claim: <= 1.2) -> "
+        f"{'met' if tr <= 1.2 else 'NOT met'}. MJX replays took {t_mjx:.0f} s incl. compile.",
+        "",
+    ]
+    return worst_over_mean, tr
+
+
+def arm6(lines):
+    args, problem, info = build(["--system", "arm6", "--starts", "2"])
+    t0 = time.perf_counter()
+    res, _, _ = tune(args, problem, info, iters=20)
+    t_tune = time.perf_counter() - t0
+    ev = opt.evaluate(problem, stack(info["rule"], res.gains), chunk=2)
+    r = rmse(ev.trajectory).mean(axis=1)
+    factor = r[0] / r[1]
+    lines += [
+        "## 3. The 6-joint arm (arm6, UR5-like), 18 gains, 20 iterations",
+        "",
+        f"`lagrax autotune --system arm6` defaults (quintic to q0 + 0.2 rad, torque limits "
+        f"{', '.join(f'{x:g}' for x in info['limit'])} N m, noise, 1 cycle delay), 2 starts: "
+        f"RMSE {r[0]:.4g} rad (rule, w = 10 rad/s) -> {r[1]:.4g} rad (tuned): {factor:.2f}x "
+        f"(claim: >= 3x) -> {'met' if factor >= 3 else 'NOT met'}. Cost {res.initial_cost:.4g} "
+        f"-> {res.cost:.4g}; {res.simulations} simulations, {t_tune:.0f} s incl. compile.",
+        "",
+    ]
+    return factor
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--seeds", type=int, default=5)
+    p.add_argument("--out", default=None, help="also write the report to this file")
+    p.add_argument("--skip", default="", help="comma list of sections to skip: 1,2,3")
+    a = p.parse_args()
+    skip = set(a.skip.split(","))
+    t0 = time.perf_counter()
+    lines = [
+        "# lagrax autotune: benchmark (issue 5)",
+        "",
+        f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores "
+        "(the shared 2-core CPU sandbox; other sessions were running, so wall times are noisy), "
+        f"jax {jax.__version__}, {jax.devices()[0]}, float64. "
+        "Produced by `python benchmarks/bench_autotune.py`.",
+        "",
+    ]
+    if "1" not in skip:
+        two_link(range(a.seeds), lines)
+    if "2" not in skip:
+        robust(lines)
+    if "3" not in skip:
+        arm6(lines)
+    lines.append(f"Total {time.perf_counter() - t0:.0f} s.")
+    text = "\n".join(lines) + "\n"
+    print(text)
+    if a.out:
+        with open(a.out, "w") as f:
+            f.write(text)
+
+
+if __name__ == "__main__":
+    main()
