@@ -14,6 +14,7 @@ from lagrax import __version__
 _COMMANDS = {
     "simulate": "Simulate a batch of controlled arms and write trajectories, metrics and a plot.",
     "autotune": "Tune PID gains by gradient descent and compare with classic rules and MJX.",
+    "identify": "Identify an arm's inertial parameters from data or an MJX simulation.",
 }
 
 
