@@ -62,9 +62,11 @@ bodies) are stale: they belong to the state *before* the step (Euler) or to the 
 Only `time`, `qpos`, `qvel` (and `act`) are advanced. Call `mjx.forward` before reading them.
 """
 
+import contextlib
 import copy
 import functools
 import importlib.resources
+import io
 import os
 import pathlib
 from collections.abc import Callable
@@ -75,7 +77,11 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx as _mjx
+
+# mujoco.mjx prints "Failed to import warp" to stdout when the optional GPU backend (warp) is
+# absent; lagrax never uses that backend, and the message would land in every command's output.
+with contextlib.redirect_stdout(io.StringIO()):
+    from mujoco import mjx as _mjx
 
 from lagrax.dynamics import chain as _chain
 from lagrax.dynamics.lagrangian import (
