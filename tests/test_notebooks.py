@@ -3,7 +3,8 @@
 Each `notebooks/*.ipynb` becomes one test, so a new notebook is picked up without editing this
 file. A notebook is executed by nbclient in a fresh IPython kernel, with the notebooks folder
 as its working directory, matplotlib's non-interactive Agg backend (no display is needed) and
-the test suite's XLA_FLAGS (conftest.py: MJX's CPU flag and a cheaper compile). Notebooks check their own claims with `assert`, so a failed check fails the test.
+the test suite's XLA_FLAGS (conftest.py: MJX's CPU flag and a cheaper compile). Notebooks
+check their own claims with `assert`, so a failed check fails the test.
 """
 
 import os
