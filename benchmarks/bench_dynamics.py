@@ -389,7 +389,7 @@ def _variants():
     # The pieces of the Lagrangian path, to see where forward dynamics spends its time.
     v["L(q, qd) value (one forward pass)"] = ("pieces", lambda c, q, qd, t: L(c)(q, qd))
     v["grad L (dL/dq, dL/dqd)"] = ("pieces", lambda c, q, qd, t: jax.grad(L(c), (0, 1))(q, qd))
-    v["M and h by one linearize (fd without the solve)"] = (
+    v["M and h by one linearize of grad L (the first core's fd, no solve)"] = (
         "pieces",
         lambda c, q, qd, t: linearized(c, q, qd),
     )
@@ -398,7 +398,7 @@ def _variants():
         lambda c, q, qd, t: (ld.mass_matrix(c, q), ld.bias(c, q, qd)),
     )
     # Mass matrix.
-    v["M: mass_matrix (jacfwd of grad_qd L; current)"] = (
+    v["M: mass_matrix (shipped)"] = (
         "mass_matrix",
         lambda c, q, qd, t: ld.mass_matrix(c, q),
     )
@@ -415,7 +415,7 @@ def _variants():
         lambda c, q, qd, t: jax.jacrev(jax.grad(L(c), argnums=1), argnums=1)(q, jnp.zeros_like(q)),
     )
     # Bias.
-    v["h: bias (jvp of dL/dqd; current)"] = ("bias", lambda c, q, qd, t: ld.bias(c, q, qd))
+    v["h: bias (shipped)"] = ("bias", lambda c, q, qd, t: ld.bias(c, q, qd))
     v["h: inverse_dynamics(q, qd, 0)"] = (
         "bias",
         lambda c, q, qd, t: ld.inverse_dynamics(c, q, qd, jnp.zeros_like(qd)),
@@ -425,7 +425,7 @@ def _variants():
         lambda c, q, qd, t: christoffel_bias(c, q, qd),
     )
     # Forward dynamics.
-    v["fd: forward_dynamics (linearize, unrolled Cholesky; current)"] = (
+    v["fd: forward_dynamics (shipped)"] = (
         "forward_dynamics",
         lambda c, q, qd, t: ld.forward_dynamics(c, q, qd, t),
     )
@@ -639,12 +639,12 @@ def _table(results, dtype, batch, stat="us"):
 
 
 def _compile_text(results):
-    """First-call (trace + compile) seconds of the vmapped functions."""
+    """First-call (trace + compile) seconds and XLA flops per state of the vmapped functions."""
     lines = []
     for system in dict.fromkeys(r["system"] for r in results):
         for impl in ("lagrax", "mjx"):
             parts = [
-                f"{r['quantity']} {r['first_s']:.1f} s"
+                f"{r['quantity']} {r['first_s']:.1f} s ({r['flops'] / 1e3:.1f}k flops/state)"
                 for r in results
                 if r["system"] == system and r["impl"] == impl and r["mode"] == "batch"
             ]
@@ -736,7 +736,7 @@ def main(argv=None):
                 f"### {d}: median per-state time (us)\n\n{_table(rows, d, args.batch)}",
                 f"### {d}: best round (us), least inflated by other load\n\n"
                 f"{_table(rows, d, args.batch, 'best_us')}",
-                f"First call (trace + compile) of the vmapped functions, {d}:\n\n"
+                f"First call (trace + compile) and XLA flops of the vmapped functions, {d}:\n\n"
                 f"{_compile_text(rows)}",
             ]
         checks = _checks_text({d: outs[d]["checks"] for d in dtypes})
