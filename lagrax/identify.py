@@ -1,12 +1,13 @@
 """`lagrax identify`: identify an arm's inertial parameters from data, with held-out errors.
 
 The bare command plays the real robot with MuJoCo MJX: the shipped planar_3link arm carrying a
-hidden 0.5 kg payload at its tip tracks a seeded Fourier excitation under a PD loop for 2 s at
-1 kHz; lagrax identifies it from the nominal (payload-free) model by least squares on the base
-parameters and by the physically consistent log-Cholesky fit, and checks both on a second,
-held-out excitation:
+hidden 0.5 kg payload (at the last link's frame origin; `--payload-at 0.3,0,0` puts it at the
+tip) tracks a seeded Fourier excitation under a PD loop for 2 s at 1 kHz; lagrax identifies it
+from the nominal (payload-free) model by least squares on the base parameters and by the
+physically consistent log-Cholesky fit, and checks both on a second, held-out excitation
+(about 25 s on a 2-core CPU, most of it compiling):
 
-    lagrax identify
+    lagrax identify --payload-at 0.3,0,0
     lagrax identify --system two_link --payload 1.0 --noise 1e-3 --method both
     lagrax identify data.npz --system planar_3link --method consistent
 
@@ -42,7 +43,7 @@ import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from lagrax.simulate import UsageError, _system  # noqa: E402
+from lagrax.simulate import UsageError, _per_joint, _system  # noqa: E402
 
 _METHODS = ("ls", "consistent", "both")
 _LABELS = {"ls": "least squares", "consistent": "consistent fit"}
@@ -68,8 +69,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--simulate", action="store_true", help="simulate the data (the default with no file)"
     )
     g.add_argument("--source", choices=("mjx", "lagrax"), default="mjx", help="(default mjx)")
+    g.add_argument("--payload", type=float, default=0.5, help="hidden payload, kg (default 0.5)")
     g.add_argument(
-        "--payload", type=float, default=0.5, help="hidden tip payload, kg (default 0.5)"
+        "--payload-at",
+        help="payload position X,Y,Z in the last link's frame, m (default its origin: the tip "
+        "of the two-link arm, the last joint of planar_3link)",
     )
     g.add_argument(
         "--noise", type=float, default=0.0, help="position noise std, rad (default 0: exact)"
@@ -97,7 +101,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 _EPILOG = """\
 examples:
-  lagrax identify
+  lagrax identify --payload-at 0.3,0,0
   lagrax identify --system two_link --payload 1.0 --noise 1e-3
   lagrax identify --source lagrax --duration 4 --method consistent --iters 500
   lagrax identify recorded.npz --system arm6 --holdout 0.2
@@ -252,7 +256,8 @@ def _run(args) -> int:
         t0 = time.perf_counter()
         true = None
         if simulated:
-            true = with_payload(nominal, args.payload)
+            offset = _per_joint(args.payload_at, "--payload-at", 3, np.zeros(3))
+            true = with_payload(nominal, args.payload, jnp.asarray(offset, jnp.float64))
             train, held = _simulated(args, nominal, true, stage)
         else:
             stage("reading data")
@@ -388,6 +393,7 @@ def _summary(args, system_name, nominal, ident, results, physical, nmse, base_er
     if pi_true is not None:
         summary["truth"] = {
             "payload_kg": args.payload,
+            "payload_at_m": _per_joint(args.payload_at, "--payload-at", 3, np.zeros(3)).tolist(),
             "links": _per_link(pi_true, names, args.friction),
             "base": dict(zip(base_names, (K @ pi_true).tolist(), strict=True)),
         }

@@ -17,7 +17,8 @@ SMALL = ["--system", "planar_3link", "--duration", "1", "--iters", "60", "--quie
 
 
 def test_simulated_run_writes_parameters_errors_and_plot(tmp_path, capsys):
-    assert cli.main(["identify", *SMALL[:-1], "--out", str(tmp_path)]) == 0
+    args = ["identify", *SMALL[:-1], "--payload-at", "0.3,0,0", "--out", str(tmp_path)]
+    assert cli.main(args) == 0
     out = capsys.readouterr().out
     assert "lagrax identify: planar_3link (mjx simulation, payload 0.5 kg" in out
     assert "least squares" in out and "consistent fit" in out
@@ -35,6 +36,7 @@ def test_simulated_run_writes_parameters_errors_and_plot(tmp_path, capsys):
     assert max(fit["held_out_nmse"].values()) < 1e-4
     truth = summary["truth"]["links"]["link3"]["m"]
     assert truth == pytest.approx(1.0 + 0.5)  # the 1 kg rod and the hidden payload
+    assert summary["truth"]["payload_at_m"] == [0.3, 0.0, 0.0]
     assert set(fit["links"]["link2"]) >= {"m", "mc_x", "I_zz"}
     rows = list(csv.DictReader((tmp_path / "errors.csv").open()))
     assert [(r["method"], r["joint"]) for r in rows] == [
@@ -71,6 +73,7 @@ def test_data_file(tmp_path):
         (["--holdout", "1.5"], "--holdout must be a fraction between 0 and 1"),
         (["--window", "20"], "--window must be an odd number >= 5"),
         (["--iters", "0"], "--iters must be >= 1"),
+        (["--payload-at", "1,2"], "--payload-at: expected 1 or 3 values"),
         (["--duration", "0.01"], "gives 10 samples; need at least 61"),
         (["--system", "no_such_arm"], "--system: 'no_such_arm' is not two-link, a shipped model"),
         (["missing.npz"], "no such data file 'missing.npz'"),
