@@ -92,7 +92,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument(
         "--holdout", type=float, default=0.25, help="held-out fraction of a data file (0.25)"
     )
-    g.add_argument("--window", type=int, default=51, help="Savitzky-Golay window with --noise")
+    g.add_argument("--window", type=int, default=101, help="Savitzky-Golay window with --noise")
     g = parser.add_argument_group("output")
     g.add_argument("--out", default="runs/identify", help="output folder (default runs/identify)")
     g.add_argument("--no-plot", action="store_true", help="skip fit.png")
@@ -133,10 +133,11 @@ def _check(args) -> None:
     if args.data is not None and not pathlib.Path(args.data).is_file():
         raise UsageError(f"no such data file {args.data!r}")
     steps = int(round(args.duration / args.dt))
-    if args.data is None and steps < max(4 * args.subsample, args.window + 10):
+    need = max(4 * args.subsample, args.window + 10 if args.noise > 0 else 0)
+    if args.data is None and steps < need:
         raise UsageError(
             f"--duration {args.duration} s at --dt {args.dt} s gives {steps} samples; need at "
-            f"least {max(4 * args.subsample, args.window + 10)}"
+            f"least {need}"
         )
 
 

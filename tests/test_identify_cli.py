@@ -74,7 +74,8 @@ def test_data_file(tmp_path):
         (["--window", "20"], "--window must be an odd number >= 5"),
         (["--iters", "0"], "--iters must be >= 1"),
         (["--payload-at", "1,2"], "--payload-at: expected 1 or 3 values"),
-        (["--duration", "0.01"], "gives 10 samples; need at least 61"),
+        (["--duration", "0.01"], "gives 10 samples; need at least 16"),
+        (["--duration", "0.1", "--noise", "1e-3"], "gives 100 samples; need at least 111"),
         (["--system", "no_such_arm"], "--system: 'no_such_arm' is not two-link, a shipped model"),
         (["missing.npz"], "no such data file 'missing.npz'"),
         (["missing.npz", "--simulate"], "give a data file or --simulate, not both"),
@@ -100,3 +101,12 @@ def test_unknown_method_is_an_argparse_error(capsys):
         cli.main(["identify", "--method", "magic"])
     assert e.value.code == 2
     assert "invalid choice: 'magic'" in capsys.readouterr().err
+
+
+def test_noisy_positions_from_lagrax(tmp_path):
+    """1 mrad on q, qd and qdd by Savitzky-Golay: held-out torque nMSE still under 1 %."""
+    args = ["identify", *SMALL, "--source", "lagrax", "--noise", "1e-3", "--method", "ls"]
+    assert cli.main([*args, "--duration", "2", "--no-plot", "--out", str(tmp_path)]) == 0
+    summary = json.loads((tmp_path / "parameters.json").read_text())
+    assert summary["samples"]["train"] == 2000 - 100  # the filter's edges are dropped
+    assert max(summary["methods"]["ls"]["held_out_nmse"].values()) < 1e-2
