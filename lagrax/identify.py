@@ -460,7 +460,8 @@ def _print_table(summary, names, elapsed) -> None:
         f"parameters; {elapsed:.1f} s incl. compile"
     )
     col = 12
-    header = f"{'method':<16}" + "".join(f"{'nMSE ' + n:>{col}}" for n in names)
+    short = names if max(len(n) for n in names) <= 6 else [f"j{j + 1}" for j in range(len(names))]
+    header = f"{'method':<16}" + "".join(f"{'nMSE ' + n:>{col}}" for n in short)
     header += f"{'base err':>{col}}{'physical':>{col}}"
     print(header)
     print("-" * len(header))
@@ -470,6 +471,8 @@ def _print_table(summary, names, elapsed) -> None:
         err = "-" if err is None else f"{err:.3g}"
         phys = sum(m["physical"].values())
         print(f"{m['label']:<16}{cells}{err:>{col}}{f'{phys}/{len(names)} links':>{col}}")
+    if short is not names:
+        print("joints: " + ", ".join(f"{a} = {b}" for a, b in zip(short, names, strict=True)))
     print("(nMSE: held-out torque MSE / variance per joint; base err: max relative error of the")
     print(" base parameters against the truth; physical: links with a positive definite")
     print(" pseudo-inertia)")
