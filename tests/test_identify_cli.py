@@ -106,7 +106,7 @@ def test_unknown_method_is_an_argparse_error(capsys):
 def test_noisy_positions_from_lagrax(tmp_path):
     """1 mrad on q, qd and qdd by Savitzky-Golay: held-out torque nMSE still under 1 %."""
     args = ["identify", *SMALL, "--source", "lagrax", "--noise", "1e-3", "--method", "ls"]
-    assert cli.main([*args, "--duration", "2", "--no-plot", "--out", str(tmp_path)]) == 0
+    assert cli.main([*args, "--no-plot", "--out", str(tmp_path)]) == 0
     summary = json.loads((tmp_path / "parameters.json").read_text())
-    assert summary["samples"]["train"] == 2000 - 100  # the filter's edges are dropped
+    assert summary["samples"]["train"] == 1000 - 100  # the filter's edges are dropped
     assert max(summary["methods"]["ls"]["held_out_nmse"].values()) < 1e-2
