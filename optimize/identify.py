@@ -323,8 +323,9 @@ def identifiability(W, names=None, *, tol: float = 1e-8) -> Identifiability:
     K = np.zeros((rank, p))
     K[np.arange(rank), independent] = 1.0
     K[:, dependent] = beta
-    s = np.linalg.svd(Ws, compute_uv=False)
-    _, _, Vt = np.linalg.svd(Ws, full_matrices=True)
+    # All p right singular vectors, without the (N, N) left factor a full SVD of a tall W would
+    # build (29 GB for 10 s of 1 kHz data on a 6-joint arm): the thin SVD has them when N >= p.
+    _, s, Vt = np.linalg.svd(Ws, full_matrices=Ws.shape[0] < Ws.shape[1])
     null = Vt[rank:].T  # (p, p - r) in scaled coordinates; same support as unscaled
     status = []
     for j in range(p):
