@@ -97,7 +97,7 @@ def test_full_gain_matrix_couples_joints():
 
 
 @settings(max_examples=20, deadline=None)
-@given(st.floats(-50, 50), st.floats(0.1, 20))
+@given(st.floats(-50, 50, allow_subnormal=False), st.floats(0.1, 20))  # XLA flushes subnormals
 def test_limits(tau, limit):
     tau, limit = jnp.asarray(tau), jnp.asarray(limit)
     clipped = apply_limit(tau, limit, "clip")

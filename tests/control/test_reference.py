@@ -71,7 +71,9 @@ def test_minimum_jerk_equals_rest_to_rest_quintic():
 @given(vec2, vec2, vec2, vec2, vec2, vec2, st.floats(0.2, 3.0))
 def test_quintic_meets_all_boundary_conditions(q0, q1, v0, v1, a0, a1, T):
     ref = Quintic(q0, q1, duration=T, qd0=v0, qd1=v1, qdd0=a0, qdd1=a1)
-    eps = 1e-9  # just inside the window, where the derivatives are the polynomial's
+    # Just inside the window, where the derivatives are the polynomial's. Close enough that the
+    # jerk's first-order drift of qdd (up to ~1e5 rad/s^3 at T = 0.2 s) stays below 1e-6.
+    eps = 1e-12
     start, end = ref(eps), ref(T - eps)
     np.testing.assert_allclose(start.q, q0, atol=1e-8)
     np.testing.assert_allclose(start.qd, v0, atol=1e-6)
