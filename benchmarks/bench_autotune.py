@@ -4,10 +4,10 @@
    samples): the tuned cost against the best of random search given 6x the tuner's simulations
    (same cost, same box, same scenarios), and the tuned RMSE against the bandwidth rule's
    (the tuner's start, w = 10 rad/s), plus the best bandwidth rule in hindsight (w swept).
-2. Robust tuning: payload U(0, 2) kg on 8 scenarios, 5 ms delay (5 cycles), noise, CVaR_0.25:
-   worst-payload RMSE against the mean on a held-out grid of 9 payloads 0..2 kg (and the same
-   for gains tuned on the nominal plant), and the MJX transfer ratio (same step, 5x finer step,
-   RK4) of the robust gains.
+2. Robust tuning: 8 scenarios with payloads 0..2 kg, 5 ms delay (5 cycles), noise; CVaR_0.25
+   over random payloads and the worst case over a payload grid: worst-payload RMSE against
+   the mean on a held-out grid of 9 payloads (and the same for gains tuned on the nominal
+   plant), and the MJX transfer ratio (same step, 5x finer step, RK4) of the robust gains.
 3. The 6-joint arm (18 gains): RMSE reduction from the rule's gains in 20 iterations.
 
 Run: `python benchmarks/bench_autotune.py [--seeds 5] [--out benchmarks/RESULTS-autotune.md]`.
@@ -76,12 +76,13 @@ def two_link(seeds, lines):
         "`lagrax autotune` defaults: quintic 0 -> (0.5, -0.3) rad in 0.6 s, 1000 cycles of 1 ms, "
         "Euler, float64, torque limits 2|G(q0)| + 10 diag M(q0) = (109, 30) N m, noise 1e-4 rad, "
         "1 cycle delay, 2 noise scenarios, MSE + 1e-13 torque rate + 0.01 saturation + 1 "
-        "overshoot; tuner: 2 starts, 40 iterations, Adam lr 0.25 on log-gains in [rule/10, "
-        "rule x 10]; random search log-uniform in the same box.",
+        "overshoot; tuner: 2 starts, 40 iterations, Adam lr 0.5 on log-gains in [rule/30, "
+        "rule x 30]; random search log-uniform in the same box. 'Best rule in hindsight' "
+        "sweeps the bandwidth rule over w = 5..60 rad/s and keeps the w of lowest cost.",
         "",
         "| seed | tuned cost | random search best (6x sims) | cost ratio tuned/search | "
         "tuner sims | search sims | rule RMSE | tuned RMSE | RMSE ratio rule/tuned | "
-        "best rule in hindsight RMSE (w) | tuner s | search s |",
+        "best rule in hindsight: cost, RMSE (w) | tuner s | search s |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     ratios, rmse_ratios = [], []
@@ -106,14 +107,15 @@ def two_link(seeds, lines):
         ev = opt.evaluate(problem, stack(info["rule"], res.gains, *rules), chunk=8)
         r = rmse(ev.trajectory).mean(axis=1)  # mean over the scenarios
         rule_rmse, tuned_rmse, sweep = r[0], r[1], r[2:]
-        best = int(np.argmin(sweep))
+        best = int(np.argmin(ev.cost[2:]))  # the rule's bandwidth with the lowest cost
         ratio = res.cost / search.cost
         ratios.append(ratio)
         rmse_ratios.append(rule_rmse / tuned_rmse)
         lines.append(
             f"| {seed} | {res.cost:.4g} | {search.cost:.4g} | {ratio:.3f} | {res.simulations} | "
             f"{search.simulations} | {rule_rmse:.4g} | {tuned_rmse:.4g} | "
-            f"{rule_rmse / tuned_rmse:.2f} | {sweep[best]:.4g} ({sweep_w[best]:g}) | "
+            f"{rule_rmse / tuned_rmse:.2f} | {ev.cost[2 + best]:.4g}, {sweep[best]:.4g} "
+            f"({sweep_w[best]:g}) | "
             f"{t_tune:.0f} | {t_search:.0f} |"
         )
         print(lines[-1], flush=True)
@@ -132,47 +134,72 @@ def two_link(seeds, lines):
 
 
 def robust(lines):
-    base = ["--delay", "5", "--batch", "8", "--randomize", "payload=0:2"]
-    args, problem, info = build([*base, "--robust", "cvar:0.25"])
-    _, ideal_problem, ideal_info = build(["--delay", "5", "--batch", "2"])  # nominal plant
-    t0 = time.perf_counter()
-    res, _, _ = tune(args, problem, info)
-    t_robust = time.perf_counter() - t0
-    ideal, _, _ = tune(args, ideal_problem, ideal_info)
-    grid = np.linspace(0.0, 2.0, 9)
-    held_out = problem.replace(
-        scenarios=opt.make_scenarios(problem.n_dof, len(grid), payloads=grid, seed=100),
-        robust="mean",
+    # 8 training scenarios with a 5-cycle (5 ms) delay, noise, and the auto torque limits for
+    # the 2 kg payload ((268, 89) N m); two robust variants: CVaR_0.25 over payloads drawn
+    # U(0, 2) as `--randomize payload=0:2` draws them, and the worst case over an even grid.
+    # The physics runs at 0.25 ms (4 substeps per 1 ms cycle): gains this stiff, this close to
+    # the delay's stability limit, otherwise exploit the error of 1 ms Euler (checked below).
+    base = ["--delay", "5", "--batch", "8", "--randomize", "payload=0:2", "--substeps", "4"]
+    args, cvar_problem, info = build([*base, "--robust", "cvar:0.25"])
+    limit = ",".join(f"{x:g}" for x in info["limit"])
+    grid8 = opt.make_scenarios(2, 8, payloads=np.linspace(0.0, 2.0, 8), seed=args.seed)
+    worst_problem = cvar_problem.replace(scenarios=grid8, robust="worst")
+    _, nominal_problem, nominal_info = build(  # the nominal plant, the same drive
+        ["--delay", "5", "--batch", "2", "--torque-limit", limit, "--substeps", "4"]
     )
-    ev = opt.evaluate(held_out, stack(info["rule"], ideal.gains, res.gains), chunk=3)
-    r = rmse(ev.trajectory)  # (3, 9)
+    runs = {}
+    for name, problem, inf in (
+        ("tuned on nominal", nominal_problem, nominal_info),
+        ("robust, CVaR_0.25, payload ~ U(0, 2)", cvar_problem, info),
+        ("robust, worst case, payload grid", worst_problem, info),
+    ):
+        t0 = time.perf_counter()
+        res, _, _ = tune(args, problem, inf)
+        runs[name] = (res, time.perf_counter() - t0, problem)
+        print(name, res.cost, res.iterations, flush=True)
+    grid = np.linspace(0.0, 2.0, 9)
+    held_out = cvar_problem.replace(
+        scenarios=opt.make_scenarios(2, len(grid), payloads=grid, seed=100), robust="mean"
+    )
+    sets = [info["rule"]] + [r[0].gains for r in runs.values()]
+    r = rmse(opt.evaluate(held_out, stack(*sets), chunk=4).trajectory)  # (4, 9)
+    best_res, _, best_problem = runs["robust, worst case, payload grid"]
     t0 = time.perf_counter()
-    mjx = opt.validate_mjx(problem, stack(res.gains), [res.cost])
+    mjx = opt.validate_mjx(best_problem, stack(best_res.gains), [best_res.cost])
     t_mjx = time.perf_counter() - t0
     lines += [
         "## 2. Robust tuning: payload 0-2 kg, 5 ms delay, noise",
         "",
-        "Tuned on 8 scenarios with payload ~ U(0, 2) kg at the tip, a 5-cycle (5 ms) delay and "
-        "1e-4 rad noise, CVaR_0.25 of the scenario costs; evaluated on a held-out grid of 9 "
-        "payloads 0, 0.25, ..., 2 kg (new noise keys). 'Nominal' gains are tuned the same way "
-        "on the nominal plant only (2 noise scenarios, same delay).",
+        "Tuned on 8 scenarios, each with a payload at the tip, a 5-cycle (5 ms) measurement "
+        f"delay, 1e-4 rad noise and torque limits {limit} N m (auto for the 2 kg payload), "
+        "the physics at 0.25 ms (`--substeps 4`): "
+        "CVaR_0.25 of the costs over payloads drawn U(0, 2) kg (`--randomize payload=0:2 "
+        "--robust cvar:0.25`), or the worst case over payloads 0, 2/7, ..., 2 kg. 'Tuned on "
+        "nominal': the same drive, the nominal plant only. All are evaluated on a held-out "
+        "grid of 9 payloads 0, 0.25, ..., 2 kg with new noise keys. Box: the rule's gains "
+        "/ 30 to x 30 (`--bounds` default).",
         "",
-        "| gains | RMSE per payload (0 .. 2 kg), rad | mean | worst | worst / mean |",
-        "|---|---|---|---|---|",
+        "| gains | RMSE per payload (0 .. 2 kg), rad | mean | worst | worst / mean | "
+        "iterations | tuning s |",
+        "|---|---|---|---|---|---|---|",
     ]
-    for name, row in zip(("bandwidth rule", "tuned on nominal", "robust (CVaR)"), r, strict=True):
+    names = ["bandwidth rule", *runs]
+    for i, (name, row) in enumerate(zip(names, r, strict=True)):
+        its, secs = ("-", "-") if i == 0 else (runs[name][0].iterations, f"{runs[name][1]:.0f}")
         lines.append(
             f"| {name} | {' '.join(f'{x:.3g}' for x in row)} | {row.mean():.4g} | "
-            f"{row.max():.4g} | {row.max() / row.mean():.3f} |"
+            f"{row.max():.4g} | {row.max() / row.mean():.3f} | {its} | {secs} |"
         )
-    worst_over_mean = r[2].max() / r[2].mean()
+    worst_over_mean = r[3].max() / r[3].mean()
+    cvar_over_mean = r[2].max() / r[2].mean()
     lines += [
         "",
-        f"Robust gains: worst-payload RMSE / mean = {worst_over_mean:.3f} (claim: <= 1.5) -> "
-        f"{'met' if worst_over_mean <= 1.5 else 'NOT met'}. Tuning took {t_robust:.0f} s "
-        f"({res.iterations} iterations, {res.simulations} simulations).",
+        f"Worst-case robust gains: worst-payload RMSE / mean = {worst_over_mean:.3f} (claim: "
+        f"<= 1.5) -> {'met' if worst_over_mean <= 1.5 else 'NOT met'}; CVaR_0.25 on random "
+        f"payloads: {cvar_over_mean:.3f} ({'met' if cvar_over_mean <= 1.5 else 'not met'}).",
         "",
-        "MJX replay of the robust gains on the 8 training scenarios (cost J_MJX / J_lagrax):",
+        "MJX replay of the worst-case robust gains on their 8 training scenarios "
+        "(J_MJX / J_lagrax):",
         "",
         "| replay | integrator | physics step | MJX cost | transfer ratio |",
         "|---|---|---|---|---|",
@@ -183,10 +210,24 @@ def robust(lines):
             f"{rep['cost'][0]:.4g} | {rep['ratio'][0]:.4f} |"
         )
     tr = float(mjx["transfer_ratio"][0])
+    # The same worst-case tuning with the physics at the control step (1 ms Euler).
+    coarse = worst_problem.replace(substeps=1)
+    coarse_res, _, _ = tune(args, coarse, info)
+    coarse_mjx = opt.validate_mjx(coarse, stack(coarse_res.gains), [coarse_res.cost])
+    ratios = ", ".join(
+        f"{name} {rep['ratio'][0]:.3f}"
+        for name, rep in zip(("same", "fine", "other"), coarse_mjx["replays"], strict=True)
+    )
     lines += [
         "",
-        f"lagrax cost {res.cost:.4g}; largest transfer ratio {tr:.4f} (claim: <= 1.2) -> "
+        f"lagrax cost {best_res.cost:.4g}; largest transfer ratio {tr:.4f} (claim: <= 1.2) -> "
         f"{'met' if tr <= 1.2 else 'NOT met'}. MJX replays took {t_mjx:.0f} s incl. compile.",
+        "",
+        "The same worst-case tuning with the physics at the 1 ms control step (`--substeps 1`, "
+        f"the CLI default) reaches a lagrax cost of {coarse_res.cost:.4g}, but its MJX transfer "
+        f"ratios are {ratios} (same 1 ms Euler, 0.2 ms Euler, 1 ms RK4): the stiffer gains it "
+        "finds owe part of their cost to the coarse integrator's error, which is what the MJX "
+        "replay is there to catch. Tuning on substeps (or RK4) removes it.",
         "",
     ]
     return worst_over_mean, tr

@@ -81,7 +81,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--torque-limit",
         default="auto",
         help="torque limit per joint, comma list, N m, or none; default auto: 2 |G(q0)| + 10 "
-        "rad/s^2 x diag M(q0), rounded up",
+        "rad/s^2 x diag M(q0) of the heaviest randomised plant, rounded up",
     )
     g.add_argument("--limit", choices=("clip", "tanh"), default="clip", help="limit shape")
     g.add_argument(
@@ -152,15 +152,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--w-overshoot", type=float, default=1.0, help="per rad^2 (default 1)")
     g = parser.add_argument_group("tuner")
     g.add_argument("--iters", type=int, default=40, help="optimiser steps (default 40)")
-    g.add_argument("--lr", type=float, default=0.25, help="learning rate, log-gain units (0.25)")
+    g.add_argument("--lr", type=float, default=0.5, help="learning rate, log-gain units (0.5)")
     g.add_argument("--starts", type=int, default=2, help="starts tuned at once (default 2)")
     g.add_argument("--patience", type=int, default=10, help="early stopping (default 10)")
     g.add_argument("--clip", type=float, default=1.0, help="gradient global-norm clip (1)")
     g.add_argument(
         "--bounds",
         type=float,
-        default=10.0,
-        help="box: the initial gains / F to x F (default 10); random search samples it too",
+        default=30.0,
+        help="box: the initial gains / F to x F (default 30); random search samples it too",
     )
     g.add_argument("--fast-compile", action="store_true", help="XLA -O0: for small runs")
     g = parser.add_argument_group("baselines and validation")
@@ -295,11 +295,19 @@ def run(args) -> int:
         return 2
 
 
-def _auto_limit(system, q0):
+def _auto_limit(system, q0, randomize):
+    """2 |G(q0)| + 10 rad/s^2 diag M(q0), rounded up to N m, for the heaviest plant the
+    randomisation allows (the largest payload, masses scaled by 1 + F): enough to hold the
+    start pose twice over and accelerate each joint's own inertia."""
     import jax.numpy as jnp
 
     from lagrax.dynamics import gravity, mass_matrix
+    from lagrax.dynamics.payload import scale_masses, with_payload
 
+    if "payload" in randomize:
+        system = with_payload(system, randomize["payload"][1])
+    if "mass" in randomize:
+        system = scale_masses(system, 1.0 + randomize["mass"][0])
     q = jnp.asarray(q0)
     G = np.abs(np.asarray(gravity(system, q), np.float64))
     inertia = np.diag(np.asarray(mass_matrix(system, q), np.float64))
@@ -333,16 +341,16 @@ def build(args):
         goal = "0.5,-0.3" if two_link else ",".join(f"{x + 0.2:g}" for x in q0)
         ref_text = f"quintic:{goal}:{0.6 * horizon:g}"
     make_ref, ref_needs_q0, ref_text = _reference(ref_text, n, q0, horizon, dtype, two_link)
+    if ("payload" in randomize or "mass" in randomize) and not hasattr(system, "mass"):
+        raise UsageError("--randomize payload/mass needs a chain model")
     if args.torque_limit == "auto":
-        limit = _auto_limit(system, q0)
+        limit = _auto_limit(system, q0, randomize)
     elif args.torque_limit == "none":
         limit = None
     else:
         limit = _per_joint(args.torque_limit, "--torque-limit", n)
         if not np.all(limit > 0):
             raise UsageError(f"--torque-limit must be positive, got {args.torque_limit}")
-    if ("payload" in randomize or "mass" in randomize) and not hasattr(system, "mass"):
-        raise UsageError("--randomize payload/mass needs a chain model")
 
     rule = {
         k: np.asarray(v, np.float64)
@@ -433,7 +441,6 @@ def _run(args) -> int:
     system_name, names, q0, ref_text = (info[k] for k in ("system_name", "names", "q0", "ref_text"))
     limit, randomize, rule, init = (info[k] for k in ("limit", "randomize", "rule", "init"))
     dtype, n, B = info["dtype"], problem.n_dof, problem.batch
-    opts = info
     out = pathlib.Path(args.out)
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -495,20 +502,33 @@ def _run(args) -> int:
     interrupted = tuned.reason == "interrupted"
     sections["tuned"] = {"gains": tuned.gains, "simulations": tuned.simulations}
     sections["initial"] = {"gains": tuned.initial_gains, "simulations": B}
+    if interrupted:
+        # Save the best gains at once, with the tuner's own costs: the evaluation below may
+        # still have to compile, and a second Ctrl-C must not lose them.
+        info.update(interrupted=True, elapsed=time.perf_counter() - t_start)
+        partial = {
+            "initial": dict(sections["initial"], cost=tuned.initial_cost),
+            "tuned": dict(sections["tuned"], cost=tuned.cost),
+        }
+        result = _result(
+            args, problem, tuned, None, None, partial, ["initial", "tuned"], None, info
+        )
+        _write_text(out / "result.json", json.dumps(result, indent=1, allow_nan=False) + "\n")
+        _write_text(out / "history.csv", _history_csv(tuned, names, B))
 
     # 2. Baselines (skipped after a Ctrl-C; a Ctrl-C here skips the rest).
     relay = search = None
     try:
         if interrupted:
             raise KeyboardInterrupt
-        if "rule" in opts["baselines"]:
+        if "rule" in info["baselines"]:
             sections["rule"] = {"gains": rule, "simulations": B}
-        if "relay" in opts["baselines"]:
+        if "relay" in info["baselines"]:
             say("relay experiments (Ziegler-Nichols) ...")
             relay = opt.relay_gains(problem, bandwidth=args.bandwidth, zeta=args.zeta)
             sections["relay"] = {"gains": relay.gains, "simulations": relay.simulations + B}
-        if "random" in opts["baselines"]:
-            kind, value = opts["budget"]
+        if "random" in info["baselines"]:
+            kind, value = info["budget"]
             budget = int(round(value * tuned.simulations)) if kind == "factor" else int(value)
             budget = max(budget, B)
             sbar = None
@@ -558,20 +578,20 @@ def _run(args) -> int:
             metrics=_metrics(opt, _index(traj, i), B),
         )
     mjx = None
-    if opts["mjx"] and not interrupted:
+    if info["mjx"] and not interrupted:
         other = "rk4" if args.integrator == "euler" else "euler"
         settings = {
             "same": (args.integrator, args.substeps),
             "fine": (args.integrator, args.substeps * _FINE),
             "other": (other, args.substeps),
         }
-        replays = [settings[r] for r in opts["mjx"]]
+        replays = [settings[r] for r in info["mjx"]]
         try:
             say(f"MJX replays: {', '.join(f'{i} x{s}' for i, s in replays)} ...")
             which = [order.index("initial"), order.index("tuned")]
             sub = {k: v[np.asarray(which)] for k, v in gains_batch.items()}
             mjx = opt.validate_mjx(problem, sub, ev.cost[which], replays=replays)
-            mjx["names"] = [opts["mjx"][i] for i in range(len(replays))]
+            mjx["names"] = [info["mjx"][i] for i in range(len(replays))]
         except KeyboardInterrupt:
             interrupted = True
             mjx = None
@@ -1004,6 +1024,12 @@ def _print_table(result, order, names) -> None:
             for r in result["mjx"]["replays"]
         ]
         print(f"MJX transfer ratio (MJX cost / lagrax cost, tuned): {'; '.join(parts)}")
+        if result["mjx"]["transfer_ratio"] > 1.2:
+            print(
+                "warning: the tuned cost depends on the integrator (transfer ratio "
+                f"{result['mjx']['transfer_ratio']:.3g} > 1.2): tune with --substeps 4 or "
+                "--integrator rk4"
+            )
     if result.get("interrupted"):
         print("interrupted: the best gains found so far were kept")
     g, at = result["gains"], result["tuner"]["at_bound"]

@@ -282,9 +282,6 @@ def scenario(problem: "Problem", sc_one: Scenarios):
 # ------------------------------------------------------------------------------------------
 
 
-ROBUST = ("mean", "worst", "cvar:ALPHA")
-
-
 def _parse_robust(robust: str) -> tuple[str, float]:
     if robust in ("mean", "worst"):
         return robust, 1.0
@@ -1003,7 +1000,7 @@ def rule_gains(
     }
 
 
-def gain_bounds(gains: dict, factor: float = 10.0) -> tuple[dict, dict]:
+def gain_bounds(gains: dict, factor: float = 30.0) -> tuple[dict, dict]:
     """A box around some gains: `(lower, upper)` = (gains / factor, gains * factor)."""
     if not factor > 1:
         raise ValueError(f"the bound factor must be > 1, got {factor}")
@@ -1074,7 +1071,7 @@ def tune_gains(
     spread: float = 1.0,
     seed: int = 0,
     iters: int = 60,
-    lr: float = 0.1,
+    lr: float = 0.5,
     clip: float = 1.0,
     lr_cut: float = 0.5,
     min_lr: float = 1e-4,
@@ -1091,14 +1088,15 @@ def tune_gains(
         init: the starting gains {"kp", "ki", "kd"} (default: the controller's); use
             `rule_gains` for the physical rule.
         tune: which gains to tune (the others stay at `init`); tuned gains must be positive.
-        lower, upper: box bounds on the tuned gains (default `gain_bounds(init, 10)`).
+        lower, upper: box bounds on the tuned gains (default `gain_bounds(init, 30)`).
         starts: S, the number of starts; start 0 is `init`, the others
             $\\log K = \\log K_{init} + u$ with $u \\sim U(-s, s)$ per entry (s = `spread`),
             clipped to the box.
         spread: see `starts` (in log units; 1.0 is a factor e either way).
         seed: seed of the other starts.
         iters, lr, clip, lr_cut, min_lr, patience, rtol, optimizer, callback, fast_compile: as in
-            `minimize` (lr in log-gain units: 0.1 changes gains by about 10 % a step).
+            `minimize` (lr in log-gain units: Adam moves each log-gain by up to about lr a
+            step, so 0.5 is a factor 1.65; rejected steps halve it).
 
     Returns:
         A `TuneResult`.

@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from lagrax.control import Trajectory
-from lagrax.dynamics import mjx_model, mjx_rollout
+from lagrax.dynamics import Chain, mjx_model, mjx_rollout
 from lagrax.optimize.cost import trajectory_cost
 from lagrax.optimize.tune import (
     _FAST_COMPILE,
@@ -53,7 +53,12 @@ def mjx_models(problem: Problem):
     Raises:
         ValueError: if the plant is not a `lagrax.dynamics.Chain`.
     """
-    leaves, treedef = None, None
+    if not isinstance(problem.system, Chain):
+        raise ValueError(
+            "an MJX replay needs a lagrax.dynamics.Chain plant (written with to_mjcf), got "
+            f"{type(problem.system).__name__}"
+        )
+    treedef = None
     stacked = []
     for b in range(problem.batch):
         system = scenario(problem, _index(problem.scenarios, b))[0]
