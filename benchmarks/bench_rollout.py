@@ -166,38 +166,55 @@ def _rollout_fn(engine: str, model: str, dtype: str, B: int, steps: int, integra
 
 
 def _worker_rollouts(spec: dict) -> None:
+    """All engines for one model and one XLA_FLAGS setting, size by size. The engines' timed
+    calls are interleaved (A B C A B C ...), so a load change on a shared machine hits all of
+    them alike and the ratios stay meaningful."""
     jax = _setup(spec["dtype"])
     import numpy as np
 
     device = str(jax.devices()[0])
-    previous = None  # (B, run seconds) of the last measured size, for the projection
+    previous = {}  # engine -> (B, run seconds) of its last measured batched size
     for B in spec["batches"]:
-        base = {k: spec[k] for k in ("engine", "model", "fusion", "dtype", "integrator", "steps")}
-        base.update(B=B, device=device, devices=len(jax.devices()))
-        repeats = spec["repeats"]
-        if previous is not None:
-            one_run = previous[1] * B / previous[0]
-            repeats = repeats if one_run < 30 else 1  # long runs: one timed call
-            if one_run * (1 + repeats) > spec["max_seconds"]:
-                projected = one_run * (1 + repeats)
-                _emit(dict(base, skipped=f"projected {projected:.0f} s > --max-seconds"))
-                continue
-        fn = _rollout_fn(
-            spec["engine"], spec["model"], spec["dtype"], B, spec["steps"], spec["integrator"]
-        )
-        first, run = _time(fn, repeats)
-        q, diverged = fn()
-        _emit(
-            dict(
-                base,
-                compile_s=max(first - run, 0.0),
-                run_s=run,
-                steps_per_s=B * spec["steps"] / run,
-                diverged=int(np.sum(np.asarray(diverged))),
-                q_final=np.asarray(q[0, -1], np.float64).tolist(),
+        fns, firsts, best, repeats = {}, {}, {}, spec["repeats"]
+        for engine in spec["engines"]:
+            base = {k: spec[k] for k in ("model", "fusion", "dtype", "integrator", "steps")}
+            base.update(engine=engine, B=B, device=device, devices=len(jax.devices()))
+            # Project from a batched size only: at B = 1 a step is latency-bound, and scaling
+            # that linearly would overestimate a batch by orders of magnitude.
+            if engine in previous and previous[engine][0] >= 256:
+                one_run = previous[engine][1] * B / previous[engine][0]
+                if one_run >= 30:
+                    repeats = 1  # long runs: one timed call each
+                if one_run * (1 + repeats) > spec["max_seconds"]:
+                    projected = one_run * (1 + repeats)
+                    _emit(dict(base, skipped=f"projected {projected:.0f} s > --max-seconds"))
+                    continue
+            fn = _rollout_fn(
+                engine, spec["model"], spec["dtype"], B, spec["steps"], spec["integrator"]
             )
-        )
-        previous = (B, run)
+            start = time.perf_counter()
+            out = jax.block_until_ready(fn())
+            firsts[engine] = (time.perf_counter() - start, out, base)
+            fns[engine] = fn
+            best[engine] = float("inf")
+        for _ in range(repeats):
+            for engine, fn in fns.items():
+                start = time.perf_counter()
+                jax.block_until_ready(fn())
+                best[engine] = min(best[engine], time.perf_counter() - start)
+        for engine, (first, (q, diverged), base) in firsts.items():
+            run = best[engine]
+            _emit(
+                dict(
+                    base,
+                    compile_s=max(first - run, 0.0),
+                    run_s=run,
+                    steps_per_s=B * spec["steps"] / run,
+                    diverged=int(np.sum(np.asarray(diverged))),
+                    q_final=np.asarray(q[0, -1], np.float64).tolist(),
+                )
+            )
+            previous[engine] = (B, run)
 
 
 def _worker_grads(spec: dict) -> None:
@@ -216,26 +233,31 @@ def _worker_grads(spec: dict) -> None:
         return jnp.mean(traj.error**2)
 
     gains = pid.gains
-    forward = jax.jit(cost)
-    reverse = jax.jit(jax.grad(cost))
-    fwd_mode = jax.jit(jax.jacfwd(cost))
+    fns = {
+        "rollout cost": jax.jit(cost),
+        "grad reverse": jax.jit(jax.grad(cost)),
+        "grad forward": jax.jit(jax.jacfwd(cost)),
+    }
     base = {k: spec[k] for k in ("model", "fusion", "dtype", "integrator", "steps", "B")}
     base.update(engine="lagrax", device=str(jax.devices()[0]), params=3 * chain.n_dof)
-    times = {}
-    for name, fn in (
-        ("rollout cost", forward),
-        ("grad reverse", reverse),
-        ("grad forward", fwd_mode),
-    ):
-        first, run = _time(lambda fn=fn: fn(gains), spec["repeats"])
-        times[name] = run
+    firsts, best = {}, {}
+    for name, fn in fns.items():
+        start = time.perf_counter()
+        jax.block_until_ready(fn(gains))
+        firsts[name], best[name] = time.perf_counter() - start, float("inf")
+    for _ in range(spec["repeats"]):  # interleaved, so that the ratios survive load changes
+        for name, fn in fns.items():
+            start = time.perf_counter()
+            jax.block_until_ready(fn(gains))
+            best[name] = min(best[name], time.perf_counter() - start)
+    for name in fns:
         _emit(
             dict(
                 base,
                 mode=name,
-                compile_s=max(first - run, 0.0),
-                run_s=run,
-                ratio=run / times["rollout cost"],
+                compile_s=max(firsts[name] - best[name], 0.0),
+                run_s=best[name],
+                ratio=best[name] / best["rollout cost"],
             )
         )
 
@@ -280,27 +302,28 @@ def _worker_memory(spec: dict) -> None:
 
 
 def _spawn(kind: str, spec: dict, fusion: str, timeout: float) -> list[dict]:
+    """Run one worker process; its records (each tagged with `kind`), plus an error record if
+    it failed or timed out (the records it printed before are kept)."""
     env = dict(os.environ)
     flags = env.get("XLA_FLAGS", "").replace(FUSION_OFF, "").strip()
     if fusion == "off":
         flags = (flags + " " + FUSION_OFF).strip()
     env["XLA_FLAGS"] = flags
     cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", kind, json.dumps(spec)]
+    error = None
     try:
         proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout)
+        out = proc.stdout
+        if proc.returncode != 0:
+            tail = proc.stderr.strip().splitlines()[-3:] or [f"exit status {proc.returncode}"]
+            error = " | ".join(tail)
     except subprocess.TimeoutExpired as e:
         out = e.stdout.decode() if isinstance(e.stdout, bytes) else (e.stdout or "")
-        records = [json.loads(line[7:]) for line in out.splitlines() if line.startswith("RESULT ")]
-        return records + [
-            dict(spec, fusion=fusion, error=f"worker timed out after {timeout:.0f} s")
-        ]
-    records = [
-        json.loads(line[7:]) for line in proc.stdout.splitlines() if line.startswith("RESULT ")
-    ]
-    if proc.returncode != 0:
-        tail = proc.stderr.strip().splitlines()[-3:]
-        records.append(dict(spec, fusion=fusion, error=" | ".join(tail)))
-    return records
+        error = f"worker timed out after {timeout:.0f} s"
+    records = [json.loads(line[7:]) for line in out.splitlines() if line.startswith("RESULT ")]
+    if error is not None:
+        records.append(dict(spec, fusion=fusion, error=error))
+    return [dict(r, kind=kind) for r in records]
 
 
 def _machine() -> dict:
@@ -363,17 +386,18 @@ def _tables(records: list[dict], machine: dict, args) -> str:
         "| vs MJX (same fusion) | vs best MJX |"
     )
     lines.append("|---|---:|---|---|---:|---:|---:|---:|---:|")
-    roll = [r for r in records if "mode" not in r and r.get("kind") != "memory" and "B" in r]
+    roll = [r for r in records if r.get("kind") == "rollouts"]
     for model in args.models:
         for B in args.batches:
             rows = [r for r in roll if r.get("model") == model and r.get("B") == B]
             mjx_best = max(
                 (r.get("steps_per_s", 0) for r in rows if r.get("engine") == "mjx"), default=0
             )
-            for r in sorted(rows, key=lambda r: (r["engine"], r["fusion"])):
+            for r in sorted(rows, key=lambda r: (r.get("engine", ""), r.get("fusion", ""))):
                 if "error" in r:
                     what = f"error: {r['error'][:80]}"
-                    lines.append(f"| {model} | {B} | {r['engine']} | {r['fusion']} | {what} |||||")
+                    eng = r.get("engine", ",".join(r.get("engines", [])))
+                    lines.append(f"| {model} | {B} | {eng} | {r['fusion']} | {what} |||||")
                     continue
                 if "skipped" in r:
                     what = f"skipped ({r['skipped']})"
@@ -405,7 +429,7 @@ def _tables(records: list[dict], machine: dict, args) -> str:
                     f"| {model} | {B} | {r['engine']} | {r['fusion']} | {rate} "
                     f"| {r['run_s']:.3g} | {r['compile_s']:.3g} | {ratio} | {best} |"
                 )
-    grads = [r for r in records if "mode" in r]
+    grads = [r for r in records if r.get("kind") == "grads"]
     if grads:
         lines.append("")
         lines.append(
@@ -499,6 +523,7 @@ def main(argv=None) -> int:
     )
     p.add_argument("--json", help="write all records to this JSON file")
     p.add_argument("--markdown", help="write the tables to this Markdown file")
+    p.add_argument("--render", help="only print the tables of a JSON file written by --json")
     args = p.parse_args(argv)
     args.batches = [
         int(b) for b in (args.batches or ("1,256" if args.quick else "1,1024,16384")).split(",")
@@ -508,13 +533,17 @@ def main(argv=None) -> int:
     args.memory_steps = args.memory_steps or (2000 if args.quick else 10000)
     args.models = [m for m in args.models.split(",") if m]
     engines = [e for e in args.engines.split(",") if e]
+    if args.render:
+        saved = json.loads(Path(args.render).read_text())
+        print(_tables(saved["records"], saved["machine"], args))
+        return 0
     machine = _machine()
     fusions = [f for f in args.fusion.split(",") if f] if machine["backend"] == "cpu" else ["n/a"]
     records = []
 
     def run(kind, spec, fusion, timeout):
         print(
-            f"# {kind} {spec.get('engine', '')} {spec['model']} fusion={fusion}",
+            f"# {kind} {','.join(spec.get('engines', []))} {spec['model']} fusion={fusion}",
             file=sys.stderr,
             flush=True,
         )
@@ -527,36 +556,30 @@ def main(argv=None) -> int:
         dtype=args.dtype, integrator=args.integrator, steps=args.steps, repeats=args.repeats
     )
     for model in args.models:
-        for engine in engines:
-            if engine == "lagrax-L" and model != "two_link":
-                continue
-            for fusion in fusions:
-                spec = dict(
-                    common,
-                    engine=engine,
-                    model=model,
-                    batches=args.batches,
-                    max_seconds=args.max_seconds,
-                )
-                run(
-                    "rollouts",
-                    spec,
-                    fusion,
-                    timeout=args.max_seconds * (len(args.batches) + 2) + 600,
-                )
+        model_engines = [e for e in engines if e != "lagrax-L" or model == "two_link"]
+        for fusion in fusions:
+            spec = dict(
+                common,
+                engines=model_engines,
+                model=model,
+                batches=args.batches,
+                max_seconds=args.max_seconds,
+            )
+            budget = args.max_seconds * len(model_engines) * (len(args.batches) + 1) + 900
+            run("rollouts", spec, fusion, timeout=budget)
     if not args.no_grad:
         for model in args.models:
             for fusion in fusions:
-                spec = dict(common, model=model, B=args.grad_batch)
-                run("grads", spec, fusion, timeout=3 * args.max_seconds + 600)
+                spec = dict(common, model=model, B=args.grad_batch, repeats=1)
+                run("grads", spec, fusion, timeout=6 * args.max_seconds + 1800)
     if not args.no_memory:
         for model in args.models:
             spec = dict(common, model=model, steps=args.memory_steps)
             run("memory", spec, fusions[-1], timeout=1800)
-    text = _tables(records, machine, args)
-    print(text)
     if args.json:
         Path(args.json).write_text(json.dumps({"machine": machine, "records": records}, indent=1))
+    text = _tables(records, machine, args)
+    print(text)
     if args.markdown:
         Path(args.markdown).write_text(text + "\n")
     return 0
