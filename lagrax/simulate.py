@@ -464,7 +464,7 @@ def _run(args) -> int:
     import jax.numpy as jnp
 
     from lagrax import control
-    from lagrax.dynamics.payload import scale_masses, with_payload
+    from lagrax.dynamics import scale_masses, with_payload
 
     dtype = jnp.float64 if args.precision == "float64" else jnp.float32
     system, system_name = _system(args.system, dtype)

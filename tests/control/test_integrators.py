@@ -2,11 +2,13 @@
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+import lagrax.dynamics
 from lagrax.control import euler_step, integrate, rk4_step
 from lagrax.dynamics import LagrangianSystem, forward_dynamics
 
@@ -103,29 +105,37 @@ def test_substeps_are_steps_of_dt_over_s():
     np.testing.assert_allclose(single[1], qd + 1e-3 * qdd, rtol=1e-14)
 
 
-def test_rk4_steps_equal_mjx_rk4_steps():
-    # Euler against MJX is the closed-loop test in test_rollout.py (two-link arm, 2,000 steps).
-    mjx_bridge = pytest.importorskip("lagrax.dynamics.mjx")
-    chain = mjx_bridge.load_model("planar_3link")
-    _, m = mjx_bridge.mjx_model(chain)
+@pytest.mark.parametrize("integrator", ["euler", "rk4"])
+def test_steps_equal_mujoco_steps(integrator):
+    """Against MuJoCo's own Euler and RK4 (C, float64: MJX implements the same tableau; the
+    closed loop against MJX itself is in test_rollout.py), on a 3-link arm with rod inertias."""
+    chain = lagrax.dynamics.load_model("planar_3link")
+    m, _ = lagrax.dynamics.mjx_model(chain, integrator=integrator, timestep=2e-3)
+    d = mujoco.MjData(m)
     n = chain.n_dof
     rng = np.random.default_rng(3)
     steps, dt = 50, 2e-3
     q0, qd0 = rng.normal(scale=0.3, size=n), rng.normal(scale=0.5, size=n)
     torques = rng.normal(scale=2.0, size=(steps, n))
-    ref = mjx_bridge.mjx_rollout(m, q0, qd0, dt=dt, steps=steps, integrator="rk4", torques=torques)
+    d.qpos[:], d.qvel[:] = q0, qd0
+    expected = []
+    for tau in torques:
+        d.qfrc_applied[:] = tau
+        mujoco.mj_step(m, d)
+        expected.append((d.qpos.copy(), d.qvel.copy()))
+    step = euler_step if integrator == "euler" else rk4_step
 
     @jax.jit
     def run(q0, qd0, torques):
         def body(state, tau):
-            state = rk4_step(chain, *state, tau, dt)
+            state = step(chain, *state, tau, dt)
             return state, state
 
         return jax.lax.scan(body, (q0, qd0), torques)[1]
 
     q, qd = run(jnp.asarray(q0), jnp.asarray(qd0), jnp.asarray(torques))
-    np.testing.assert_allclose(q, ref.q[1:], atol=1e-12)
-    np.testing.assert_allclose(qd, ref.qd[1:], atol=1e-10)
+    np.testing.assert_allclose(q, np.array([e[0] for e in expected]), atol=1e-12)
+    np.testing.assert_allclose(qd, np.array([e[1] for e in expected]), atol=1e-10)
 
 
 def test_errors():

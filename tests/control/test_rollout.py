@@ -12,6 +12,7 @@ import numpy as np
 import optax
 import pytest
 
+import lagrax.dynamics
 from lagrax.control import (
     Step,
     Trajectory,
@@ -20,8 +21,7 @@ from lagrax.control import (
     make_pid,
     rollout,
 )
-from lagrax.dynamics import LagrangianSystem, planar_two_link
-from lagrax.dynamics.payload import with_payload
+from lagrax.dynamics import LagrangianSystem, planar_two_link, with_payload
 
 rollout_module = importlib.import_module("lagrax.control.rollout")  # the name is the function
 
@@ -69,7 +69,7 @@ def _cost(traj: Trajectory):
 
 def test_lecture_pid_equals_the_same_closed_loop_in_mjx(arm, pid, ref):
     """The issue's acceptance check: 2,000 steps at dt = 1 ms, Euler, float64, to 1e-8."""
-    mjx_bridge = pytest.importorskip("lagrax.dynamics.mjx")
+    mjx_bridge = lagrax.dynamics
     chain = mjx_bridge.load_model("two_link")
     _, m = mjx_bridge.mjx_model(chain)
     q0 = jnp.array([0.1, -0.2])

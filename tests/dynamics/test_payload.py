@@ -13,9 +13,10 @@ from lagrax.dynamics import (
     planar_two_link,
     potential_energy,
     random_chain,
+    scale_masses,
     space_jacobian,
+    with_payload,
 )
-from lagrax.dynamics.payload import scale_masses, with_payload
 
 
 def test_payload_at_the_tip_of_the_lecture_arm_is_a_heavier_m2():
