@@ -48,7 +48,6 @@ from lagrax.simulate import UsageError, _per_joint, _randomize, _reference, _sys
 
 _BASELINES = ("rule", "relay", "random")
 _REPLAYS = ("same", "fine", "other")
-_FINE = 5  # substeps of the "fine" MJX replay
 _AUTOTUNE_RANDOMIZE = ("payload", "mass", "q0")
 
 
@@ -579,19 +578,16 @@ def _run(args) -> int:
         )
     mjx = None
     if info["mjx"] and not interrupted:
-        other = "rk4" if args.integrator == "euler" else "euler"
-        settings = {
-            "same": (args.integrator, args.substeps),
-            "fine": (args.integrator, args.substeps * _FINE),
-            "other": (other, args.substeps),
-        }
-        replays = [settings[r] for r in info["mjx"]]
+        settings = opt.replay_settings(problem)
         try:
-            say(f"MJX replays: {', '.join(f'{i} x{s}' for i, s in replays)} ...")
+            say(
+                "MJX replays: "
+                + ", ".join(f"{r} ({settings[r][0]} x{settings[r][1]})" for r in info["mjx"])
+                + " ..."
+            )
             which = [order.index("initial"), order.index("tuned")]
             sub = {k: v[np.asarray(which)] for k, v in gains_batch.items()}
-            mjx = opt.validate_mjx(problem, sub, ev.cost[which], replays=replays)
-            mjx["names"] = [info["mjx"][i] for i in range(len(replays))]
+            mjx = opt.validate_mjx(problem, sub, ev.cost[which], replays=info["mjx"])
         except KeyboardInterrupt:
             interrupted = True
             mjx = None
@@ -780,7 +776,7 @@ def _result(args, problem, tuned, relay, search, sections, order, mjx, info: dic
             "gain_sets": ["initial", "tuned"],
             "replays": [
                 {
-                    "name": name,
+                    "name": r["name"],
                     "integrator": r["integrator"],
                     "substeps": r["substeps"],
                     "timestep": r["timestep"],
@@ -788,7 +784,7 @@ def _result(args, problem, tuned, relay, search, sections, order, mjx, info: dic
                     "transfer_ratio": {"initial": r["ratio"][0], "tuned": r["ratio"][1]},
                     "diverged": {"initial": r["diverged"][0], "tuned": r["diverged"][1]},
                 }
-                for name, r in zip(mjx["names"], mjx["replays"], strict=True)
+                for r in mjx["replays"]
             ],
             "transfer_ratio": float(mjx["transfer_ratio"][1]),
             "note": "transfer ratio = MJX cost / lagrax cost; the headline is the tuned gains' "
@@ -895,7 +891,7 @@ def _plot_steps(path, traj, order, mjx, names, system_name) -> None:
     replay = None
     if mjx is not None:
         k = int(np.argmax([r["substeps"] for r in mjx["replays"]]))  # the finest replay
-        replay = (mjx["trajectories"][k], mjx["names"][k])
+        replay = (mjx["trajectories"][k], mjx["replays"][k]["name"])
     for j in range(n):
         ax_q, ax_t = axes[j]
         ax_q.plot(t, traj.q_ref[it, 0, :, j], "k--", lw=1, label="reference")

@@ -48,7 +48,14 @@ from lagrax.optimize.tune import (
     scenario_costs,
     tune_gains,
 )
-from lagrax.optimize.validate import REPLAYS, Replay, mjx_models, mjx_replay, validate_mjx
+from lagrax.optimize.validate import (
+    REPLAYS,
+    Replay,
+    mjx_models,
+    mjx_replay,
+    replay_settings,
+    validate_mjx,
+)
 
 __all__ = [
     "GAINS",
@@ -76,6 +83,7 @@ __all__ = [
     "overshoot",
     "random_search",
     "relay_gains",
+    "replay_settings",
     "robust_reduce",
     "rule_gains",
     "saturation",

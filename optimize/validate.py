@@ -34,11 +34,34 @@ from lagrax.optimize.tune import (
     scenario,
 )
 
-__all__ = ["REPLAYS", "Replay", "mjx_models", "mjx_replay", "validate_mjx"]
+__all__ = ["REPLAYS", "Replay", "mjx_models", "mjx_replay", "replay_settings", "validate_mjx"]
 
-REPLAYS = (("euler", 1), ("euler", 5), ("rk4", 1))
-"""The default replays (integrator, substeps): the same step and integrator, a 5x finer
-step, and the other integrator."""
+REPLAYS = ("same", "fine", "other")
+"""The default replays, relative to the problem's own integration (`replay_settings`): the same
+step and integrator, a 5x finer step, and the other integrator at the same step."""
+
+_FINE = 5
+
+
+def replay_settings(problem: Problem) -> dict[str, tuple[str, int]]:
+    """The (integrator, substeps) of each named replay for this problem: "same" = the
+    problem's, "fine" = 5x its substeps, "other" = the other integrator at its substeps.
+
+    Example:
+        >>> from lagrax.control import make_pid
+        >>> from lagrax.dynamics import planar_two_link
+        >>> from lagrax.optimize import make_problem
+        >>> p = make_problem(planar_two_link(), make_pid(1.0, 1.0, 1.0, dt=1e-3), jnp.zeros(2),
+        ...                  jnp.zeros(2), steps=10, substeps=4)
+        >>> replay_settings(p)
+        {'same': ('euler', 4), 'fine': ('euler', 20), 'other': ('rk4', 4)}
+    """
+    other = "rk4" if problem.integrator == "euler" else "euler"
+    return {
+        "same": (problem.integrator, problem.substeps),
+        "fine": (problem.integrator, _FINE * problem.substeps),
+        "other": (other, problem.substeps),
+    }
 
 
 def mjx_models(problem: Problem):
@@ -217,23 +240,38 @@ def validate_mjx(problem: Problem, gains_batch: dict, lagrax_cost, *, replays=RE
         problem: the `Problem`.
         gains_batch: {"kp", "ki", "kd"}, each (C, n).
         lagrax_cost: (C,) the same gain sets' costs on lagrax (e.g. `evaluate(...).cost`).
-        replays: (integrator, substeps) pairs (default `REPLAYS`).
+        replays: names from `replay_settings` ("same", "fine", "other"; default all three)
+            or explicit (integrator, substeps) pairs.
 
     Returns:
-        dict with "replays": a list of dicts (integrator, substeps, timestep, cost (C,),
+        dict with "replays": a list of dicts (name, integrator, substeps, timestep, cost (C,),
         scenario_cost (C, B), ratio (C,), diverged (C, B); numpy), "transfer_ratio" (C,): the
         largest ratio over the replays, and "trajectories": the `Replay` objects.
+
+    Raises:
+        ValueError: for an unknown replay name.
     """
     lagrax_cost = np.asarray(lagrax_cost, np.float64)
+    settings = replay_settings(problem)
+    named = []
+    for r in replays:
+        if isinstance(r, str):
+            if r not in settings:
+                raise ValueError(f"replay names are {tuple(settings)}, got {r!r}")
+            named.append((r, *settings[r]))
+        else:
+            integrator, substeps = r
+            named.append((f"{integrator} x{substeps}", integrator, substeps))
     models = mjx_models(problem)
     out, objs = [], []
-    for integrator, substeps in replays:
+    for name, integrator, substeps in named:
         r = mjx_replay(
             problem, gains_batch, integrator=integrator, substeps=substeps, models=models
         )
         objs.append(r)
         out.append(
             {
+                "name": name,
                 "integrator": integrator,
                 "substeps": substeps,
                 "timestep": r.timestep,
