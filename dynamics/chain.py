@@ -16,12 +16,14 @@ A `Chain` of n joints holds, per link i (Modern Robotics, ch. 4 and 8):
 
 The link poses are $T_i(q) = e^{[S_1] q_1} \\cdots e^{[S_i] q_i} M_i$ and the space twist of
 link i is $\\mathcal{V}_i = \\sum_{j \\le i} J_{s,j}(q)\\, \\dot q_j$ with
-$J_{s,j} = \\mathrm{Ad}_{e^{[S_1]q_1} \\cdots e^{[S_{j-1}]q_{j-1}}} S_j$. The kinetic energy is
+$J_{s,j} = \\mathrm{Ad}_{e^{[S_1]q_1} \\cdots e^{[S_{j-1}]q_{j-1}}} S_j$ (`forward_pass`, behind
+the kinematics functions). The kinetic energy is
 $K = \\sum_i \\tfrac12 m_i |\\dot p_{c,i}|^2 + \\tfrac12 \\omega_{b,i}^T I_i \\omega_{b,i}$ and
-the potential $P = -\\sum_i m_i\\, g \\cdot p_{c,i}$; `lagrax.dynamics.lagrangian` takes
-M, C and G from $L = K - P$ by autodiff. Friction is not part of L (it dissipates; no
-Lagrangian gives it): it enters the equations of motion as the extra generalised force
-$\\tau_f$ above, outside the bias $h = C \\dot q + G$.
+the potential $P = -\\sum_i m_i\\, g \\cdot p_{c,i}$; `lagrangian` evaluates $L = K - P$ by
+one sweep in joint frames (the same quantities, with no 3x3 product per state), and
+`lagrax.dynamics.lagrangian` takes M, C and G from it by autodiff. Friction is not part of L
+(it dissipates; no Lagrangian gives it): it enters the equations of motion as the extra
+generalised force $\\tau_f$ above, outside the bias $h = C \\dot q + G$.
 
 Units are SI (m, kg, kg m^2, rad, m/s^2; friction N m s/rad and N m, or N s/m and N for a
 prismatic joint).
@@ -30,6 +32,7 @@ prismatic joint).
 import dataclasses
 import functools
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -562,27 +565,134 @@ def forward_pass(chain: Chain, q):
     return R_link, p_link, jnp.concatenate([v, w], axis=1)
 
 
-def _com_positions(chain: Chain, R, p):
-    return p + _mv(R, chain.com)
+class JointFrames(NamedTuple):
+    """The chain re-expressed in joint frames, for the Lagrangian's recursion (`joint_frames`).
+
+    Joint frame i has its z axis along joint i's axis and, for a revolute joint, its origin on
+    the axis; at q its pose is $F_{i-1}(q)\\, C_i\\, e^{[\\hat z] q_i}$ (a rotation about or a
+    translation along its own z), where $C_i = (R_i, p_i)$ is the constant transform from frame
+    i-1 to frame i at q = 0 (frame 0: the space frame).
+
+    Attributes:
+        rotation: (n, 3, 3) $R_i$.
+        offset: (n, 3) $p_i$.
+        com: (n, 3) link i's centre of mass in joint frame i.
+        inertia: (n, 3, 3) link i's rotational inertia about its COM, in joint frame i's axes.
+    """
+
+    rotation: jax.Array
+    offset: jax.Array
+    com: jax.Array
+    inertia: jax.Array
 
 
-def kinetic(chain: Chain, kinematics, qd):
-    """$K = \\sum_i \\tfrac12 m_i |v_{c,i}|^2 + \\tfrac12 \\omega_{b,i}^T I_i \\omega_{b,i}$, with
-    $v_{c,i} = v_i + \\omega_i \\times p_{c,i}$ from link i's space twist
-    $(v_i, \\omega_i) = \\sum_{j \\le i} J_{s,j} \\dot q_j$; `kinematics` is `forward_pass`'s."""
-    R, p, J = kinematics
-    V = jnp.cumsum(J * qd[:, None], axis=0)  # space twists of the links
-    v, w = V[:, :3], V[:, 3:]
-    v_c = v + jnp.cross(w, _com_positions(chain, R, p))
-    w_b = _mtv(R, w)
-    rotational = jnp.sum(w_b * _mv(chain.inertia, w_b), axis=1)
-    return 0.5 * jnp.sum(chain.mass * jnp.sum(v_c * v_c, axis=1) + rotational)
+def _frame_along(a):
+    """A rotation whose third column is the unit vector a (Duff et al., "Building an
+    orthonormal basis, revisited", 2017): no division by zero for any a, smooth in a away from
+    the plane a_z = 0, where it switches branch (any frame about the axis gives the same
+    energies, so gradients are unaffected)."""
+    s = jnp.where(a[2] >= 0.0, 1.0, -1.0).astype(a.dtype)
+    k = -1.0 / (s + a[2])
+    b = a[0] * a[1] * k
+    x = jnp.stack([1.0 + s * a[0] ** 2 * k, s * b, -s * a[0]])
+    y = jnp.stack([b, s + a[1] ** 2 * k, -a[1]])
+    return jnp.stack([x, y, a], axis=1)
 
 
-def potential(chain: Chain, kinematics):
-    """$P = -\\sum_i m_i\\, g \\cdot p_{c,i}$ (the lecture's $m g y$ for gravity along -y)."""
-    R, p, _ = kinematics
-    return -jnp.sum(chain.mass * jnp.sum(_com_positions(chain, R, p) * chain.gravity, axis=1))
+def joint_frames(chain: Chain) -> JointFrames:
+    """`JointFrames` of a chain: a function of its parameters alone, not of the state.
+
+    For a revolute joint the frame's origin is $\\omega_i \\times v_i$, the point of the axis
+    nearest the space origin ($v_i = -\\omega_i \\times r_i$); a prismatic joint's frame sits
+    at its link's home origin. With $e^{[S_i] q_i} F_i^0 = F_i^0 e^{[\\hat z] q_i}$ (the screw
+    of joint i seen from its own frame is the unit z screw) the product of exponentials becomes
+    $T_{F_i}(q) = T_{F_{i-1}}(q)\\, C_i\\, e^{[\\hat z] q_i}$ with
+    $C_i = (F_{i-1}^0)^{-1} F_i^0$.
+    """
+    R_prev, p_prev = jnp.eye(3, dtype=chain.dtype), jnp.zeros(3, chain.dtype)
+    frames = []
+    for i, joint_type in enumerate(chain.joint_types):
+        v, w = chain.screw[i, :3], chain.screw[i, 3:]
+        R_home, p_home = chain.home[i, :3, :3], chain.home[i, :3, 3]
+        if joint_type == REVOLUTE:
+            R, p = _frame_along(w), jnp.cross(w, v)
+        else:
+            R, p = _frame_along(v), p_home
+        R_link = R.T @ R_home  # link axes in the joint frame
+        frames.append(
+            (
+                R_prev.T @ R,
+                R_prev.T @ (p - p_prev),
+                R.T @ (p_home - p) + R_link @ chain.com[i],
+                R_link @ chain.inertia[i] @ R_link.T,
+            )
+        )
+        R_prev, p_prev = R, p
+    return JointFrames(*(jnp.stack(x) for x in zip(*frames, strict=True)))
+
+
+def _rotate_into(R, c, s, x):
+    """$(R\\, R_z)^T x$ for a constant R and the rotation $R_z$ about z by the angle with
+    cosine c and sine s: the vector x of frame i-1 in the axes of joint frame i."""
+    y = _mtv(R, x)
+    return jnp.stack([c * y[0] + s * y[1], c * y[1] - s * y[0], y[2]])
+
+
+def lagrangian(chain: Chain, q, qd) -> jax.Array:
+    """$L = K - P$ of the chain at one state, by one sweep down the chain in joint frames.
+
+    Each link's body twist $(\\omega_i, v_i)$ (angular velocity and the velocity of joint frame
+    i's origin, in frame i's axes) and the gravity vector $\\gamma_i$ in frame i follow from the
+    parent's by the constant rotation $R_i$ and the joint's own rotation about z:
+    $\\omega_i = (R_i R_z(q_i))^T \\omega_{i-1} + \\hat z \\dot q_i$,
+    $v_i = (R_i R_z(q_i))^T (v_{i-1} + \\omega_{i-1} \\times p_i)$ (a prismatic joint:
+    $R_z = I$, $p_i$ grows by $R_i \\hat z q_i$ and $v_i$ gains $\\hat z \\dot q_i$). Then
+    $K = \\sum_i \\tfrac12 m_i |v_i + \\omega_i \\times c_i|^2
+    + \\tfrac12 \\omega_i^T I_i \\omega_i$ and
+    $P = -\\sum_i m_i (g \\cdot o_i + \\gamma_i \\cdot c_i)$, with the height of frame i's origin
+    along gravity $g \\cdot o_i = g \\cdot o_{i-1} + \\gamma_{i-1} \\cdot p_i$.
+
+    Only vectors travel down the chain: there is no 3x3 product per state (the constant
+    rotations are `joint_frames`, computed once per chain), which makes this L and its
+    derivatives several times cheaper than composing link poses in the space frame
+    (`forward_pass`, kept for the kinematics functions).
+    """
+    frames = joint_frames(chain)
+    cos, sin = jnp.cos(q), jnp.sin(q)
+    z = jnp.zeros(3, chain.dtype).at[2].set(1.0)
+    w = v = None  # the base is at rest
+    gamma, height = chain.gravity, 0.0
+    K = P = 0.0
+    for i, joint_type in enumerate(chain.joint_types):
+        R, p, com = frames.rotation[i], frames.offset[i], frames.com[i]
+        if joint_type == REVOLUTE:
+
+            def rotate(x, R=R, c=cos[i], s=sin[i]):
+                return _rotate_into(R, c, s, x)
+
+        else:
+            p = p + R[:, 2] * q[i]
+
+            def rotate(x, R=R):
+                return _mtv(R, x)
+
+        height = height + jnp.dot(gamma, p)
+        gamma = rotate(gamma)
+        if w is None:
+            w = jnp.zeros(3, chain.dtype)
+            v = jnp.zeros(3, chain.dtype)
+        else:
+            v = rotate(v + jnp.cross(w, p))
+            w = rotate(w)
+        if joint_type == REVOLUTE:
+            w = w + z * qd[i]
+        else:
+            v = v + z * qd[i]
+        v_com = v + jnp.cross(w, com)
+        m = chain.mass[i]
+        K = K + 0.5 * (m * jnp.dot(v_com, v_com) + jnp.dot(w, _mv(frames.inertia[i], w)))
+        P = P - m * (height + jnp.dot(gamma, com))
+    return K - P
 
 
 def _check_chain(chain) -> None:

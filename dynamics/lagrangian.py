@@ -112,22 +112,17 @@ def _state(system, q, qd=None):
     return q if qd is None else (q, _checks.vector(system, qd, "qd"))
 
 
-def _split(system):
-    """The Lagrangian as $L(q, \\dot q) = \\ell(\\phi(q), \\dot q)$.
+def _lagrangian_function(system):
+    """The system's $L(q, \\dot q)$ for one state: a chain's joint-frame sweep
+    (`lagrax.dynamics.chain.lagrangian`) or the user's function, checked to return a scalar.
 
-    $\\phi$ is everything that depends on q alone: for a chain, the link poses and space
-    Jacobian columns of one forward pass; for a user's Lagrangian, q itself. The derivative
-    calls below are arranged around this split for speed: M is the Hessian of $\\ell$ in
-    $\\dot q$ at a fixed $\\phi$ (exact, and no derivative passes through the kinematics),
-    while h needs one reverse pass ($\\partial_q L$) and one forward pass
-    ($(\\partial_q \\partial_{\\dot q} L)\\,\\dot q$) through $\\phi$.
+    The derivative calls below need only L: M is the forward-mode Jacobian of
+    $\\partial L / \\partial \\dot q$ in $\\dot q$ (exact, K being quadratic in $\\dot q$; no
+    tangent passes through the q-dependent parts), and h and the inverse dynamics come from
+    one JVP of $\\nabla L$, whose primal output is the $\\partial L / \\partial q$ they also need.
     """
     if isinstance(system, chain.Chain):
-
-        def ell(kinematics, qd):
-            return chain.kinetic(system, kinematics, qd) - chain.potential(system, kinematics)
-
-        return functools.partial(chain.forward_pass, system), ell
+        return functools.partial(chain.lagrangian, system)
 
     def user_lagrangian(q, qd):
         L = system(q, qd)
@@ -135,12 +130,11 @@ def _split(system):
             raise ValueError(f"the Lagrangian must return a scalar, got shape {jnp.shape(L)}")
         return L
 
-    return (lambda q: q), user_lagrangian
+    return user_lagrangian
 
 
 def _lagrangian(system, q, qd):
-    phi, ell = _split(system)
-    return ell(phi(q), qd)
+    return _lagrangian_function(system)(q, qd)
 
 
 @_public
@@ -161,22 +155,18 @@ def potential_energy(system, q) -> jax.Array:
 
 
 def _mass_matrix_at(system, q, qd):
-    # Forward mode over the qd-gradient of ell at fixed kinematics: n JVPs of a small reverse
-    # pass, none of which goes through the forward kinematics.
-    phi, ell = _split(system)
-    return jax.jacfwd(jax.grad(ell, argnums=1), argnums=1)(phi(q), qd)
+    # Forward mode over the qd-gradient: n JVPs of one reverse sweep, in qd only.
+    return jax.jacfwd(jax.grad(_lagrangian_function(system), argnums=1), argnums=1)(q, qd)
 
 
 def _d_dt_momentum(system, q, qd, qdd):
-    """$\\frac{d}{dt} \\partial_{\\dot q} L$ along $(\\dot q, \\ddot q)$, with
-    $\\partial_q L$: one JVP and one gradient."""
-    phi, ell = _split(system)
-
-    def momentum(q, qd):
-        return jax.grad(ell, argnums=1)(phi(q), qd)
-
-    dL_dq = jax.grad(_lagrangian, argnums=1)(system, q, qd)
-    _, d_dt = jax.jvp(momentum, (q, qd), (qd, qdd))
+    """$\\frac{d}{dt} \\partial_{\\dot q} L$ along $(\\dot q, \\ddot q)$, and $\\partial_q L$:
+    one JVP of $\\nabla L = (\\partial_q L, \\partial_{\\dot q} L)$ in the direction
+    $(\\dot q, \\ddot q)$, whose tangent's second half is
+    $(\\partial_q \\partial_{\\dot q} L)\\, \\dot q + (\\partial^2_{\\dot q} L)\\, \\ddot q$."""
+    (dL_dq, _), (_, d_dt) = jax.jvp(
+        jax.grad(_lagrangian_function(system), argnums=(0, 1)), (q, qd), (qd, qdd)
+    )
     return d_dt, dL_dq
 
 

@@ -16,7 +16,7 @@ from lagrax.dynamics import (
     random_chain,
     space_jacobian,
 )
-from lagrax.dynamics.chain import _joint_transforms
+from lagrax.dynamics.chain import _frame_along, _joint_transforms, joint_frames, lagrangian
 
 TOL = 1e-12
 
@@ -54,6 +54,49 @@ def test_forward_kinematics_is_product_of_exponentials():
     for i in range(4):
         P = P @ lie.exp(chain.screw[i] * q[i])
         np.testing.assert_allclose(forward_kinematics(chain, q, i), P @ chain.home[i], atol=1e-12)
+
+
+@pytest.mark.parametrize(
+    "axis", [[0, 0, 1], [0, 0, -1], [1, 0, 0], [0, -1, 0], [0.6, 0.0, -0.8], [1e-9, 0.0, -1.0]]
+)
+def test_frame_along_an_axis_is_a_rotation_with_that_axis_as_z(axis):
+    a = jnp.asarray(axis, dtype=jnp.float64)
+    a = a / jnp.linalg.norm(a)
+    R = _frame_along(a)
+    np.testing.assert_allclose(R.T @ R, np.eye(3), atol=TOL)
+    np.testing.assert_allclose(jnp.linalg.det(R), 1.0, atol=TOL)
+    np.testing.assert_allclose(R[:, 2], a, atol=TOL)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_joint_frame_lagrangian_equals_the_space_frame_energies(seed):
+    # Independent route: body twists from body_jacobian (PoE, space frame), the spatial
+    # inertia of each link about its own frame, COM heights from link_poses.
+    chain = random_chain(5, seed=seed, prismatic_fraction=0.5)
+    assert "prismatic" in chain.joint_types
+    rng = np.random.default_rng(seed)
+    q, qd = jnp.asarray(rng.normal(size=5)), jnp.asarray(rng.normal(size=5))
+    poses = link_poses(chain, q)
+    K = P = 0.0
+    for i in range(5):
+        v, w = jnp.split(body_jacobian(chain, q, i) @ qd, 2)
+        m, c, inertia = chain.mass[i], chain.com[i], chain.inertia[i]
+        v_com = v + jnp.cross(w, c)
+        K += 0.5 * m * v_com @ v_com + 0.5 * w @ inertia @ w
+        P -= m * chain.gravity @ (poses[i, :3, :3] @ c + poses[i, :3, 3])
+    np.testing.assert_allclose(lagrangian(chain, q, qd), K - P, rtol=1e-12, atol=1e-12)
+    frames = joint_frames(chain)  # each joint turns about (slides along) its frame's z axis
+    for i, joint_type in enumerate(chain.joint_types):
+        z = jnp.array([0, 0, 1.0, 0, 0, 0] if joint_type == "prismatic" else [0, 0, 0, 0, 0, 1.0])
+        S = lie.adjoint(_joint_frame_pose(frames, i)) @ z
+        np.testing.assert_allclose(S, chain.screw[i], atol=1e-12)
+
+
+def _joint_frame_pose(frames, i):
+    T = jnp.eye(4)
+    for k in range(i + 1):
+        T = T @ lie.make_pose(frames.rotation[k], frames.offset[k])
+    return T
 
 
 @pytest.mark.parametrize("seed", range(2))
