@@ -510,6 +510,13 @@ def _mtv(A, x):
     return jnp.einsum("...ji,...j->...i", A, x)
 
 
+def _dot(a, b):
+    """a . b for stacks of small vectors: (..., i), (..., i) -> (...)."""
+    if _elementwise():
+        return jnp.sum(a * b, axis=-1)
+    return jnp.einsum("...i,...i->...", a, b)
+
+
 def _mm(A, B):
     """A B: (..., i, k), (..., k, j) -> (..., i, j)."""
     if _elementwise():
@@ -672,7 +679,7 @@ def lagrangian(chain: Chain, q, qd) -> jax.Array:
         else:
             p = p + R[:, 2] * q[i]
         # R now takes frame i's axes to frame i-1's: _mtv(R, x) is x in frame i's axes
-        height = height + jnp.dot(gamma, p)
+        height = height + _dot(gamma, p)
         gamma = _mtv(R, gamma)
         if w is None:
             w = jnp.zeros(3, chain.dtype)
@@ -686,8 +693,8 @@ def lagrangian(chain: Chain, q, qd) -> jax.Array:
             v = v + z * qd[i]
         v_com = v + jnp.cross(w, com)
         m = chain.mass[i]
-        K = K + 0.5 * (m * jnp.dot(v_com, v_com) + jnp.dot(w, _mv(frames.inertia[i], w)))
-        P = P - m * (height + jnp.dot(gamma, com))
+        K = K + 0.5 * (m * _dot(v_com, v_com) + _dot(w, _mv(frames.inertia[i], w)))
+        P = P - m * (height + _dot(gamma, com))
     return K - P
 
 
