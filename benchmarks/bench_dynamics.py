@@ -406,9 +406,9 @@ def _variants():
         "mass_matrix",
         lambda c, q, qd, t: hessian_M(c, q),
     )
-    v["M: jacfwd(grad L) in qd (forward over reverse; shipped before session 3's switch)"] = (
+    v["M: jacfwd(jacfwd(kinetic_energy)) in qd"] = (
         "mass_matrix",
-        lambda c, q, qd, t: jax.jacfwd(jax.grad(L(c), argnums=1), argnums=1)(q, jnp.zeros_like(q)),
+        lambda c, q, qd, t: jax.jacfwd(jax.jacfwd(lambda u: ld.kinetic_energy(c, q, u)))(qd),
     )
     v["M: jacrev(grad L) in qd (reverse over reverse)"] = (
         "mass_matrix",

@@ -116,10 +116,10 @@ def _lagrangian_function(system):
     """The system's $L(q, \\dot q)$ for one state: a chain's joint-frame sweep
     (`lagrax.dynamics.chain.lagrangian`) or the user's function, checked to return a scalar.
 
-    The derivative calls below need only L: M is the second derivative of L in $\\dot q$ by
-    forward mode over forward mode (exact, K being quadratic in $\\dot q$; no tangent passes
-    through the q-dependent parts), and h and the inverse dynamics come from one JVP of
-    $\\nabla L$, whose primal output is the $\\partial L / \\partial q$ they also need.
+    The derivative calls below need only L: M is the forward-mode Jacobian of
+    $\\partial L / \\partial \\dot q$ in $\\dot q$ (exact, K being quadratic in $\\dot q$; no
+    tangent passes through the q-dependent parts), and h and the inverse dynamics come from
+    one JVP of $\\nabla L$, whose primal output is the $\\partial L / \\partial q$ they also need.
     """
     if isinstance(system, chain.Chain):
         return functools.partial(chain.lagrangian, system)
@@ -155,12 +155,13 @@ def potential_energy(system, q) -> jax.Array:
 
 
 def _mass_matrix_at(system, q, qd):
-    # Forward mode twice in qd (the qd-gradient itself by forward mode): exact, K being
-    # quadratic in qd, and no reverse sweep. Measured against forward mode over a reverse-mode
-    # gradient (the same flops): as fast in float64, 1.5x faster in float32 (CPU, arm6,
-    # vmap 1024; benchmarks/RESULTS-dynamics.md).
+    # Forward mode over the (reverse-mode) qd-gradient: n JVPs of one reverse sweep, in qd
+    # only. Forward over forward (jacfwd of jacfwd) gives the value 1.1-1.5x faster on CPU,
+    # but a reverse-mode gradient through it (a rollout's, with respect to gains or masses)
+    # cost 3x more on arm6, and on the GPU it was slower throughout
+    # (benchmarks/RESULTS-dynamics.md), so this one is kept.
     L = _lagrangian_function(system)
-    return jax.jacfwd(jax.jacfwd(L, argnums=1), argnums=1)(q, qd)
+    return jax.jacfwd(jax.grad(L, argnums=1), argnums=1)(q, qd)
 
 
 def _d_dt_momentum(system, q, qd, qdd):
