@@ -580,13 +580,18 @@ _evaluate_jit = jax.jit(_evaluate_impl)
 _evaluate_fast = jax.jit(_evaluate_impl, compiler_options=_FAST_COMPILE)
 
 
+def _gain_shapes(problem: Problem, size: int) -> dict:
+    """Shapes of a batch of `size` gain sets, to compile for (`compile_evaluate`,
+    `validate.compile_replays`)."""
+    return {k: jax.ShapeDtypeStruct((size, problem.n_dof), problem.q0.dtype) for k in GAINS}
+
+
 def compile_evaluate(problem: Problem, chunk: int, *, fast_compile: bool = False) -> None:
     """Compile (without running) the forward function that `evaluate(problem, ..., chunk=chunk)`
     and `random_search(problem, ..., chunk=chunk)` call, so that a caller can prepare it ahead,
     e.g. in a thread while the tuner runs (XLA compiles without holding Python's GIL)."""
     fn = _evaluate_fast if fast_compile else _evaluate_jit
-    gains = {k: jax.ShapeDtypeStruct((chunk, problem.n_dof), problem.q0.dtype) for k in GAINS}
-    fn.lower(problem, gains).compile()
+    fn.lower(problem, _gain_shapes(problem, chunk)).compile()
 
 
 def evaluate(

@@ -27,8 +27,8 @@ from lagrax.dynamics import Chain, mjx_model, mjx_rollout
 from lagrax.optimize.cost import trajectory_cost
 from lagrax.optimize.tune import (
     _FAST_COMPILE,
-    GAINS,
     Problem,
+    _gain_shapes,
     _index,
     _with_gains,
     robust_reduce,
@@ -266,8 +266,7 @@ def compile_replays(problem: Problem, gain_sets: int, *, replays=REPLAYS, models
     """
     named = _named_replays(problem, replays)
     models = mjx_models(problem) if models is None else models
-    dtype = problem.q0.dtype
-    gains = {k: jax.ShapeDtypeStruct((gain_sets, problem.n_dof), dtype) for k in GAINS}
+    gains = _gain_shapes(problem, gain_sets)
     for _, integrator, substeps in named:
         _replay_jit.lower(
             problem, gains, models, integrator=integrator, substeps=substeps
