@@ -13,10 +13,12 @@ loop: the lecture's PID (`lagrax.control.make_pid`, gains from diag M(q0)) track
 - MJX: `jax.vmap` of `lagrax.dynamics.mjx.mjx_rollout` (a `lax.scan` of `mjx.step` with the
   same PID object as controller, torques through `qfrc_applied`).
 
-Both store the whole trajectory. Reported: compile time (first call minus a timed call),
-run time (best of the timed calls), steps per second = B T / run time, and the ratio
-lagrax / MJX. Before timing, the engines' final states at B = 1 are compared (they must agree
-to 1e-4 in float32, 1e-8 in float64).
+Both store the whole trajectory. `--unroll` sets `lax.scan`'s unroll factor (control cycles
+per compiled loop iteration) for every engine alike: on a GPU each loop iteration costs
+launches and a host round trip for the loop condition. Reported: compile time (first call
+minus a timed call), run time (best of the timed calls), steps per second = B T / run time,
+and the ratio lagrax / MJX. Before timing, the engines' final states at B = 1 are compared
+(they must agree to 1e-4 in float32, 1e-8 in float64).
 
 XLA_FLAGS: on CPU, MJX on chains of 5+ bodies is 10-100x slower with XLA's fusion emitters
 (jax >= 0.7; jax issue 33761, mujoco issue 2957). Every engine runs twice, in separate worker
@@ -37,7 +39,8 @@ Usage (from the repository root):
     python benchmarks/bench_rollout.py --quick              # B in 1, 256; T = 200; no MJX grads
     python benchmarks/bench_rollout.py --batches 1,1024 --models two_link --json out.json
     options: --steps --dtype float32|float64 --integrator euler|rk4 --engines lagrax,mjx
-             --fusion on,off --max-seconds --grad-batch --no-grad --no-memory --markdown PATH
+             --fusion on,off --unroll 1,8 --max-seconds --grad-batch --no-grad --no-memory
+             --markdown PATH
 """
 
 import argparse
@@ -122,7 +125,9 @@ def _time(fn, repeats: int):
     return first, best
 
 
-def _rollout_fn(engine: str, model: str, dtype: str, B: int, steps: int, integrator: str):
+def _rollout_fn(
+    engine: str, model: str, dtype: str, B: int, steps: int, integrator: str, unroll: int
+):
     """A no-argument function running the batch; also returns (final q of rollout 0, diverged)."""
     import jax
     import jax.numpy as jnp
@@ -135,7 +140,9 @@ def _rollout_fn(engine: str, model: str, dtype: str, B: int, steps: int, integra
     if engine in ("lagrax", "lagrax-L"):
 
         def run():
-            traj = control.batch_rollout(chain, pid, ref, q0s, steps=steps, integrator=integrator)
+            traj = control.batch_rollout(
+                chain, pid, ref, q0s, steps=steps, integrator=integrator, unroll=unroll
+            )
             return traj.q, traj.diverged
 
         return run
@@ -156,6 +163,7 @@ def _rollout_fn(engine: str, model: str, dtype: str, B: int, steps: int, integra
                 dt=DT,
                 steps=steps,
                 integrator=integrator,
+                unroll=unroll,
                 controller=controller,
                 controller_state=pid.init(q0),
             )
@@ -178,7 +186,8 @@ def _worker_rollouts(spec: dict) -> None:
     for B in spec["batches"]:
         fns, firsts, best, repeats = {}, {}, {}, spec["repeats"]
         for engine in spec["engines"]:
-            base = {k: spec[k] for k in ("model", "fusion", "dtype", "integrator", "steps")}
+            keys = ("model", "fusion", "dtype", "integrator", "steps", "unroll")
+            base = {k: spec[k] for k in keys}
             base.update(engine=engine, B=B, device=device, devices=len(jax.devices()))
             # Project from a batched size only: at B = 1 a step is latency-bound, and scaling
             # that linearly would overestimate a batch by orders of magnitude.
@@ -191,7 +200,13 @@ def _worker_rollouts(spec: dict) -> None:
                     _emit(dict(base, skipped=f"projected {projected:.0f} s > --max-seconds"))
                     continue
             fn = _rollout_fn(
-                engine, spec["model"], spec["dtype"], B, spec["steps"], spec["integrator"]
+                engine,
+                spec["model"],
+                spec["dtype"],
+                B,
+                spec["steps"],
+                spec["integrator"],
+                spec["unroll"],
             )
             start = time.perf_counter()
             out = jax.block_until_ready(fn())
@@ -229,7 +244,13 @@ def _worker_grads(spec: dict) -> None:
 
     def cost(gains):
         traj = control.batch_rollout(
-            chain, pid.replace(**gains), ref, q0s, steps=steps, integrator=integrator
+            chain,
+            pid.replace(**gains),
+            ref,
+            q0s,
+            steps=steps,
+            integrator=integrator,
+            unroll=spec["unroll"],
         )
         return jnp.mean(traj.error**2)
 
@@ -239,7 +260,7 @@ def _worker_grads(spec: dict) -> None:
         "grad reverse": jax.jit(jax.grad(cost)),
         "grad forward": jax.jit(jax.jacfwd(cost)),
     }
-    base = {k: spec[k] for k in ("model", "fusion", "dtype", "integrator", "steps", "B")}
+    base = {k: spec[k] for k in ("model", "fusion", "dtype", "integrator", "steps", "B", "unroll")}
     base.update(engine="lagrax", device=str(jax.devices()[0]), params=3 * chain.n_dof)
     firsts, best = {}, {}
     for name, fn in fns.items():
@@ -370,6 +391,10 @@ def _fmt_rate(x) -> str:
     return f"{x:.3g}"
 
 
+def _row_order(r: dict):
+    return r.get("engine", ""), r.get("fusion", ""), r.get("unroll", 1)
+
+
 def _tables(records: list[dict], machine: dict, args) -> str:
     lines = []
     lines.append(
@@ -383,10 +408,10 @@ def _tables(records: list[dict], machine: dict, args) -> str:
     )
     lines.append("")
     lines.append(
-        "| model | B | engine | fusion | steps/s | run s | compile s "
-        "| vs MJX (same fusion) | vs best MJX |"
+        "| model | B | engine | fusion | unroll | steps/s | run s | compile s "
+        "| vs MJX (same fusion, unroll) | vs best MJX |"
     )
-    lines.append("|---|---:|---|---|---:|---:|---:|---:|---:|")
+    lines.append("|---|---:|---|---|---:|---:|---:|---:|---:|---:|")
     roll = [r for r in records if r.get("kind") == "rollouts"]
     for model in args.models:
         for B in args.batches:
@@ -394,15 +419,17 @@ def _tables(records: list[dict], machine: dict, args) -> str:
             mjx_best = max(
                 (r.get("steps_per_s", 0) for r in rows if r.get("engine") == "mjx"), default=0
             )
-            for r in sorted(rows, key=lambda r: (r.get("engine", ""), r.get("fusion", ""))):
+            for r in sorted(rows, key=_row_order):
+                u = r.get("unroll", 1)
                 if "error" in r:
                     what = f"error: {r['error'][:80]}"
                     eng = r.get("engine", ",".join(r.get("engines", [])))
-                    lines.append(f"| {model} | {B} | {eng} | {r['fusion']} | {what} |||||")
+                    lines.append(f"| {model} | {B} | {eng} | {r['fusion']} | {u} | {what} |||||")
                     continue
                 if "skipped" in r:
                     what = f"skipped ({r['skipped']})"
-                    lines.append(f"| {model} | {B} | {r['engine']} | {r['fusion']} | {what} |||||")
+                    row = f"| {model} | {B} | {r['engine']} | {r['fusion']} | {u} | {what} |||||"
+                    lines.append(row)
                     continue
                 same = next(
                     (
@@ -410,6 +437,7 @@ def _tables(records: list[dict], machine: dict, args) -> str:
                         for m in rows
                         if m.get("engine") == "mjx"
                         and m.get("fusion") == r["fusion"]
+                        and m.get("unroll", 1) == u
                         and "steps_per_s" in m
                     ),
                     None,
@@ -427,7 +455,7 @@ def _tables(records: list[dict], machine: dict, args) -> str:
                 div = f" ({r['diverged']} diverged)" if r.get("diverged") else ""
                 rate = _fmt_rate(r["steps_per_s"]) + div
                 lines.append(
-                    f"| {model} | {B} | {r['engine']} | {r['fusion']} | {rate} "
+                    f"| {model} | {B} | {r['engine']} | {r['fusion']} | {u} | {rate} "
                     f"| {r['run_s']:.3g} | {r['compile_s']:.3g} | {ratio} | {best} |"
                 )
     grads = [r for r in records if r.get("kind") == "grads"]
@@ -437,17 +465,21 @@ def _tables(records: list[dict], machine: dict, args) -> str:
             "Gradient of the batch's mean squared tracking error with respect to the PID gains:"
         )
         lines.append("")
-        lines.append("| model | B | fusion | what | params | run s | x rollout | compile s |")
-        lines.append("|---|---:|---|---|---:|---:|---:|---:|")
+        lines.append(
+            "| model | B | fusion | unroll | what | params | run s | x rollout | compile s |"
+        )
+        lines.append("|---|---:|---|---:|---|---:|---:|---:|---:|")
         for r in grads:
             if "error" in r:
                 what = f"error: {r['error'][:80]}"
                 lines.append(
-                    f"| {r.get('model')} | {r.get('B')} | {r.get('fusion')} | {what} |||||"
+                    f"| {r.get('model')} | {r.get('B')} | {r.get('fusion')} | "
+                    f"{r.get('unroll', 1)} | {what} |||||"
                 )
                 continue
             lines.append(
-                f"| {r['model']} | {r['B']} | {r['fusion']} | {r['mode']} | {r['params']} "
+                f"| {r['model']} | {r['B']} | {r['fusion']} | {r.get('unroll', 1)} "
+                f"| {r['mode']} | {r['params']} "
                 f"| {r['run_s']:.3g} | {r['ratio']:.2f} | {r['compile_s']:.3g} |"
             )
     memory = [r for r in records if r.get("kind") == "memory"]
@@ -512,6 +544,9 @@ def main(argv=None) -> int:
     p.add_argument("--fusion", default="on,off", help="XLA CPU fusion emitters: on,off (CPU only)")
     p.add_argument("--dtype", choices=("float32", "float64"), default="float32")
     p.add_argument("--integrator", choices=("euler", "rk4"), default="euler")
+    p.add_argument(
+        "--unroll", default="1", help="comma list of lax.scan unroll factors, for every engine"
+    )
     p.add_argument("--repeats", type=int, default=2, help="timed calls after the first")
     p.add_argument("--max-seconds", type=float, default=300.0, help="skip a size projected longer")
     p.add_argument(
@@ -533,6 +568,7 @@ def main(argv=None) -> int:
     args.grad_batch = args.grad_batch or (64 if args.quick else 1024)
     args.memory_steps = args.memory_steps or (2000 if args.quick else 10000)
     args.models = [m for m in args.models.split(",") if m]
+    args.unroll = [int(u) for u in args.unroll.split(",") if u]
     engines = [e for e in args.engines.split(",") if e]
     if args.render:
         saved = json.loads(Path(args.render).read_text())
@@ -547,7 +583,8 @@ def main(argv=None) -> int:
 
     def run(kind, spec, fusion, timeout):
         print(
-            f"# {kind} {','.join(spec.get('engines', []))} {spec['model']} fusion={fusion}",
+            f"# {kind} {','.join(spec.get('engines', []))} {spec['model']} fusion={fusion} "
+            f"unroll={spec.get('unroll', 1)}",
             file=sys.stderr,
             flush=True,
         )
@@ -562,20 +599,23 @@ def main(argv=None) -> int:
     for model in args.models:
         model_engines = [e for e in engines if e != "lagrax-L" or model == "two_link"]
         for fusion in fusions:
-            spec = dict(
-                common,
-                engines=model_engines,
-                model=model,
-                batches=args.batches,
-                max_seconds=args.max_seconds,
-            )
-            budget = args.max_seconds * len(model_engines) * (len(args.batches) + 1) + 900
-            run("rollouts", spec, fusion, timeout=budget)
+            for unroll in args.unroll:
+                spec = dict(
+                    common,
+                    engines=model_engines,
+                    model=model,
+                    batches=args.batches,
+                    max_seconds=args.max_seconds,
+                    unroll=unroll,
+                )
+                budget = args.max_seconds * len(model_engines) * (len(args.batches) + 1) + 900
+                run("rollouts", spec, fusion, timeout=budget)
     if not args.no_grad:
         for model in args.models:
             for fusion in fusions:
-                spec = dict(common, model=model, B=args.grad_batch, repeats=1)
-                run("grads", spec, fusion, timeout=6 * args.max_seconds + 1800)
+                for unroll in args.unroll:
+                    spec = dict(common, model=model, B=args.grad_batch, repeats=1, unroll=unroll)
+                    run("grads", spec, fusion, timeout=6 * args.max_seconds + 1800)
     if not args.no_memory:
         for model in args.models:
             spec = dict(common, model=model, steps=args.memory_steps)

@@ -106,6 +106,7 @@ class _Config:
     substeps: int
     checkpoint: int | None
     bound: float
+    unroll: int
 
 
 # ------------------------------------------------------------------------------------------
@@ -113,7 +114,7 @@ class _Config:
 # ------------------------------------------------------------------------------------------
 
 
-def _config(controller, dt, steps, integrator, substeps, checkpoint, bound) -> _Config:
+def _config(controller, dt, steps, integrator, substeps, checkpoint, bound, unroll) -> _Config:
     ctrl_dt = getattr(controller, "dt", None)
     if dt is None:
         if ctrl_dt is None:
@@ -140,6 +141,10 @@ def _config(controller, dt, steps, integrator, substeps, checkpoint, bound) -> _
         raise ValueError(
             f"checkpoint must be None or a positive int (steps per chunk), got {checkpoint!r}"
         )
+    if isinstance(unroll, bool) or not isinstance(unroll, (int, np.integer)) or unroll < 1:
+        raise ValueError(
+            f"unroll must be a positive int (cycles per loop iteration), got {unroll!r}"
+        )
     if not isinstance(bound, (int, float, np.floating)) or not bound > 0:
         raise ValueError(
             f"bound must be a positive float (largest accepted |q|, |qd|), got {bound!r}"
@@ -156,6 +161,7 @@ def _config(controller, dt, steps, integrator, substeps, checkpoint, bound) -> _
         substeps=substeps,
         checkpoint=None if checkpoint is None else int(checkpoint),
         bound=float(bound),
+        unroll=int(unroll),
     )
 
 
@@ -243,13 +249,13 @@ def _advance(system, controller, reference, carry: _Carry, k0, cfg: _Config, ste
     ks = k0 + jnp.arange(steps, dtype=jnp.int32)
     c = cfg.checkpoint
     if c is None or c >= steps:
-        return jax.lax.scan(step, carry, ks)
+        return jax.lax.scan(step, carry, ks, unroll=cfg.unroll)
 
     # Chunks of c steps, each rematerialised in the backward pass: the outer scan stores one
     # carry per chunk, the inner scan's residuals live only while its chunk is differentiated.
     @functools.partial(jax.checkpoint, prevent_cse=False)
     def chunk(carry, ks_chunk):
-        return jax.lax.scan(step, carry, ks_chunk)
+        return jax.lax.scan(step, carry, ks_chunk, unroll=cfg.unroll)
 
     n_chunks, rem = divmod(steps, c)
     carry, ys = jax.lax.scan(chunk, carry, ks[: n_chunks * c].reshape(n_chunks, c))
@@ -313,6 +319,7 @@ def rollout(
     key=None,
     checkpoint: int | None = None,
     bound: float = 1e4,
+    unroll: int = 1,
 ) -> Trajectory:
     """Simulate one closed loop for `steps` control cycles (a jitted `lax.scan`).
 
@@ -332,6 +339,9 @@ def rollout(
             mode for long horizons; static).
         bound: largest accepted $|q_i|$, $|\\dot q_i|$; beyond it the rollout is flagged
             diverged and frozen (static).
+        unroll: control cycles per iteration of the compiled loop (`lax.scan`'s unroll;
+            static). Larger values trade compile time for fewer loop iterations, which pays
+            where each iteration costs a launch (GPU); see benchmarks/RESULTS-rollout.md.
 
     Returns:
         A `Trajectory` (t, q, qd, tau, q_ref, qd_ref, diverged, diverged_step). Its dtype is the
@@ -353,7 +363,7 @@ def rollout(
         >>> print(jnp.abs(traj.error[-1]).max() < 1e-3)
         True
     """
-    cfg = _config(controller, dt, steps, integrator, substeps, checkpoint, bound)
+    cfg = _config(controller, dt, steps, integrator, substeps, checkpoint, bound, unroll)
     reference = as_reference(reference)
     q0, qd0 = _initial_state(system, controller, reference, q0, qd0)
     return _rollout_jit(system, controller, reference, q0, qd0, key, cfg=cfg)
@@ -437,6 +447,7 @@ def batch_rollout(
     key=None,
     checkpoint: int | None = None,
     bound: float = 1e4,
+    unroll: int = 1,
     devices: Sequence[Any] | None = None,
     chunk: int | None = None,
     progress: Callable[[int], None] | None = None,
@@ -457,8 +468,8 @@ def batch_rollout(
 
     Args:
         system, controller, reference, q0, qd0, steps, dt, integrator, substeps, key,
-        checkpoint, bound: as in `rollout` (key may be a batch of keys: `batched=("key", ...)`,
-            e.g. `jax.random.split(jax.random.key(0), B)`).
+        checkpoint, bound, unroll: as in `rollout` (key may be a batch of keys:
+            `batched=("key", ...)`, e.g. `jax.random.split(jax.random.key(0), B)`).
         batched: names among "system", "controller", "reference", "q0", "qd0", "key".
         devices: the devices to shard over (default all); a single device disables sharding.
         chunk: if given, run the horizon in chunks of this many cycles (one compiled chunk,
@@ -476,7 +487,7 @@ def batch_rollout(
     unknown = [b for b in names if b not in BATCHABLE]
     if unknown or not names:
         raise ValueError(f"batched must name some of {BATCHABLE}, got {tuple(batched)!r}")
-    cfg = _config(controller, dt, steps, integrator, substeps, checkpoint, bound)
+    cfg = _config(controller, dt, steps, integrator, substeps, checkpoint, bound, unroll)
     reference = as_reference(reference)
     if chunk is not None and (isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1):
         raise ValueError(f"chunk must be None or a positive int (cycles per call), got {chunk!r}")

@@ -925,6 +925,7 @@ def mjx_rollout(
     torques=None,
     controller: Callable | None = None,
     controller_state: Any = None,
+    unroll: int = 1,
 ) -> MjxRollout:
     """Step MJX from (q0, qd0) under given torques or a controller: a `lax.scan` of `mjx.step`.
 
@@ -947,6 +948,7 @@ def mjx_rollout(
         controller: a pure function `(t, q, qd, state) -> (tau, state)`, t a scalar, q, qd and
             tau (n,), state any pytree (or None).
         controller_state: the controller's initial state.
+        unroll: steps per iteration of the compiled loop (`lax.scan`'s unroll; static).
 
     Returns:
         An `MjxRollout` (t, q, qd with T + 1 rows; tau with T rows; finite).
@@ -959,6 +961,8 @@ def mjx_rollout(
         raise ValueError(f"integrator must be 'euler' or 'rk4', got {integrator!r}")
     if not isinstance(steps, int) or steps < 1:
         raise ValueError(f"steps must be a positive int, got {steps!r}")
+    if isinstance(unroll, bool) or not isinstance(unroll, int) or unroll < 1:
+        raise ValueError(f"unroll must be a positive int, got {unroll!r}")
     if torques is not None and controller is not None:
         raise ValueError("give torques or a controller, not both")
     if torques is not None:
@@ -978,11 +982,12 @@ def mjx_rollout(
         steps=steps,
         integrator=integrator.lower(),
         controller=controller,
+        unroll=unroll,
     )
 
 
-@functools.partial(jax.jit, static_argnames=("steps", "integrator", "controller"))
-def _rollout(m, q0, qd0, dt, torques, controller_state, *, steps, integrator, controller):
+@functools.partial(jax.jit, static_argnames=("steps", "integrator", "controller", "unroll"))
+def _rollout(m, q0, qd0, dt, torques, controller_state, *, steps, integrator, controller, unroll):
     d0 = _state_for(m, q0, qd0, jnp.zeros(m.nv))
     dtype = d0.qpos.dtype
     m = m.tree_replace(
@@ -1001,7 +1006,7 @@ def _rollout(m, q0, qd0, dt, torques, controller_state, *, steps, integrator, co
         d = _mjx.step(m, d.replace(qfrc_applied=tau_k))
         return (d, state), (d.time, d.qpos, d.qvel, tau_k)
 
-    _, (t, q, qd, tau) = jax.lax.scan(step, (d0, controller_state), xs)
+    _, (t, q, qd, tau) = jax.lax.scan(step, (d0, controller_state), xs, unroll=unroll)
     t = jnp.concatenate([d0.time[None], t])
     q = jnp.concatenate([d0.qpos[None], q])
     qd = jnp.concatenate([d0.qvel[None], qd])

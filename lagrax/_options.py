@@ -59,6 +59,12 @@ _SPECS: dict[str, dict] = {
     "dt": dict(type=float, default=1e-3, help="control cycle, s (default 0.001)"),
     "substeps": dict(type=int, default=1, help="physics steps per cycle (default 1)"),
     "integrator": dict(choices=("euler", "rk4"), default="euler", help="(default euler)"),
+    "unroll": dict(
+        type=int,
+        default=1,
+        help="control cycles per compiled loop iteration: compiles longer, runs faster on a GPU "
+        "(default 1)",
+    ),
     "precision": dict(choices=("float32", "float64"), default="float64"),
     "out": dict(),
     "no-plot": dict(action="store_true"),
@@ -195,6 +201,8 @@ def check(args, *, min_steps: int = 1, why_steps: str = "") -> None:
         raise UsageError(f"--dt must be a positive number of seconds, got {args.dt}")
     if args.substeps < 1:
         raise UsageError(f"--substeps must be >= 1, got {args.substeps}")
+    if getattr(args, "unroll", 1) < 1:
+        raise UsageError(f"--unroll must be >= 1, got {args.unroll}")
     if args.derivative_filter is not None and not args.derivative_filter >= 0:
         raise UsageError(f"--derivative-filter must be >= 0 s, got {args.derivative_filter}")
     if args.noise is not None and not (math.isfinite(args.noise) and args.noise >= 0):

@@ -62,7 +62,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help=f"{_options.RANDOMIZE}, gains=F (x U(1-F, 1+F)); comma-separate or repeat",
     )
     _options.add(g, "seed", help="seed of the randomisation and noise")
-    _options.add_simulation(parser.add_argument_group("simulation"), steps=2000)
+    g = parser.add_argument_group("simulation")
+    _options.add_simulation(g, steps=2000)
+    _options.add(g, "unroll")
     _options.add_output(
         parser.add_argument_group("output"), command="simulate", plots="tracking.png"
     )
@@ -329,6 +331,7 @@ def _run(args) -> int:
             dt=args.dt,
             integrator=args.integrator,
             substeps=args.substeps,
+            unroll=args.unroll,
             key=key,
             batched=tuple(batched),
             chunk=chunk,

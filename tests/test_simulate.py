@@ -42,6 +42,7 @@ def test_bare_command_writes_the_documented_outputs(tmp_path, capsys):
 def test_randomised_batch(tmp_path):
     args = ["simulate", "--batch", "5", "--randomize", "payload=0:2,mass=0.2", "--randomize"]
     args += ["q0=0.05", "--reference", "quintic:1,-0.8:0.02", "--controller", "pd-gravity"]
+    args += ["--unroll", "3"]
     assert cli.main(args + ["--no-plot", "--out", str(tmp_path)] + STEPS) == 0
     data = np.load(tmp_path / "trajectories.npz")
     assert data["q"].shape == (5, 41, 2) and data["q_ref"].shape == (5, 41, 2)  # q0 varies
@@ -50,6 +51,7 @@ def test_randomised_batch(tmp_path):
     np.testing.assert_allclose(data["q"][:, 0], data["q0"])
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["config"]["batched"] == ["q0", "system", "reference"]
+    assert summary["config"]["unroll"] == 3
     assert summary["metrics"]["rmse"]["link2"]["count"] == 5
 
 
@@ -65,6 +67,7 @@ def test_randomised_batch(tmp_path):
         (["--system", "nonexistent"], "--system: 'nonexistent' is not two-link"),
         (["--batch", "0"], "--batch must be >= 1"),
         (["--dt", "-1"], "--dt must be a positive number of seconds"),
+        (["--unroll", "0"], "--unroll must be >= 1"),
         (["--anti-windup", "conditional"], "--anti-windup needs --torque-limit"),
         (["--controller", "computed-torque", "--kp", "1"], "do not apply to --controller"),
         (["--torque-limit", "0"], "--torque-limit must be positive"),

@@ -204,6 +204,24 @@ def test_forward_mode_and_checkpointed_reverse_mode_agree(ref, params):
         np.testing.assert_allclose(chunked[k], reverse[k], rtol=1e-12)
 
 
+def test_unrolled_loop_equals_the_plain_one(pid, ref):
+    q0 = jnp.array([0.1, -0.2])
+    plain = rollout(CHEAP, pid, ref, q0, steps=50)
+    # 3 does not divide 50, nor the chunks of 20 (scan's remainder path); chunked with it too
+    for unrolled in (
+        rollout(CHEAP, pid, ref, q0, steps=50, unroll=3),
+        rollout(CHEAP, pid, ref, q0, steps=50, unroll=3, checkpoint=20),
+        batch_rollout(CHEAP, pid, ref, q0[None], steps=50, unroll=3, chunk=20),
+    ):
+        leaves = zip(
+            jax.tree_util.tree_leaves(plain), jax.tree_util.tree_leaves(unrolled), strict=True
+        )
+        for a, b in leaves:
+            np.testing.assert_allclose(
+                np.squeeze(b, 0) if b.ndim > a.ndim else b, a, rtol=1e-13, atol=1e-15
+            )
+
+
 def test_jit_equals_eager(pid, ref):
     q0 = jnp.array([0.1, -0.2])
     jitted = rollout(CHEAP, pid, ref, q0, steps=5)
@@ -298,6 +316,8 @@ def test_errors(arm, pid, ref):
         rollout(arm, pid, ref, jnp.zeros((4, 2)), steps=10)
     with pytest.raises(ValueError, match="checkpoint must be None or a positive int"):
         rollout(arm, pid, ref, q0, steps=10, checkpoint=0)
+    with pytest.raises(ValueError, match="unroll must be a positive int"):
+        rollout(arm, pid, ref, q0, steps=10, unroll=0)
     with pytest.raises(ValueError, match="controller must have init"):
         rollout(arm, lambda *a: None, ref, q0, steps=10, dt=DT)
     with pytest.raises(ValueError, match="batched must name some of"):

@@ -818,3 +818,14 @@ def test_rollout_refuses_bad_arguments():
         mjx_rollout(mx, zeros, zeros, dt=1e-3, steps=5, torques=jnp.zeros((4, 2)))
     with pytest.raises(ValueError, match=r"q must have shape \(2,\)"):
         mjx_rollout(mx, jnp.zeros(3), zeros, dt=1e-3, steps=5)
+    with pytest.raises(ValueError, match="unroll must be a positive int"):
+        mjx_rollout(mx, zeros, zeros, dt=1e-3, steps=5, unroll=0)
+
+
+def test_rollout_unrolled_equals_plain():
+    _, mx = mjx_model(planar_two_link())
+    q0, taus = jnp.array([0.1, -0.2]), jnp.linspace(-1.0, 1.0, 14).reshape(7, 2)
+    plain = mjx_rollout(mx, q0, jnp.zeros(2), dt=1e-3, steps=7, torques=taus)
+    unrolled = mjx_rollout(mx, q0, jnp.zeros(2), dt=1e-3, steps=7, torques=taus, unroll=3)
+    np.testing.assert_allclose(unrolled.q, plain.q, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(unrolled.qd, plain.qd, rtol=0, atol=1e-14)
