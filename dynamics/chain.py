@@ -496,25 +496,23 @@ def _elementwise() -> bool:
     return jax.default_backend() != "cpu"
 
 
+def _scalar_sweep(chain: Chain) -> bool:
+    """Whether `lagrangian` runs on 3-vectors as scalar components (`_Scalars`) rather than as
+    stacked arrays (`_Stacked`): on the elementwise backends (GPU), and on the CPU for chains
+    of up to 3 joints. Measured (benchmarks/RESULTS-rollout.md, session 4), batched PID
+    rollouts: H100 two-link 1.4x and arm6 1.9x faster in scalars; CPU two-link 3.6-5x faster,
+    but arm6 10% slower, and with XLA's CPU fusion emitters (jaxlib 0.10) its vmapped M and h
+    alone collapse to ~0.8 ms per state. `ELEMENTWISE_PRODUCTS` forces either form."""
+    if ELEMENTWISE_PRODUCTS is not None:
+        return ELEMENTWISE_PRODUCTS
+    return jax.default_backend() != "cpu" or chain.n_dof <= 3
+
+
 def _mv(A, x):
     """A x for stacks of small matrices: (..., i, j), (..., j) -> (..., i)."""
     if _elementwise():
         return jnp.sum(A * x[..., None, :], axis=-1)
     return jnp.einsum("...ij,...j->...i", A, x)
-
-
-def _mtv(A, x):
-    """A^T x: (..., j, i), (..., j) -> (..., i)."""
-    if _elementwise():
-        return jnp.sum(A * x[..., :, None], axis=-2)
-    return jnp.einsum("...ji,...j->...i", A, x)
-
-
-def _dot(a, b):
-    """a . b for stacks of small vectors: (..., i), (..., i) -> (...)."""
-    if _elementwise():
-        return jnp.sum(a * b, axis=-1)
-    return jnp.einsum("...i,...i->...", a, b)
 
 
 def _mm(A, B):
@@ -638,12 +636,137 @@ def joint_frames(chain: Chain) -> JointFrames:
     return JointFrames(*(jnp.stack(x) for x in zip(*frames, strict=True)))
 
 
-def _turned(R, c, s):
-    """$R\\, R_z$ for a constant R and the rotation $R_z$ about z by the angle with cosine c
-    and sine s: a mix of R's first two columns. Formed once per state and joint, then applied
-    to every vector that crosses the joint (measured faster than rotating each vector by R and
-    then by $R_z$: CPU, arm6, vmap 1024, forward dynamics 5.5 -> 3.8 us per state)."""
-    return jnp.stack([R[:, 0] * c + R[:, 1] * s, R[:, 1] * c - R[:, 0] * s, R[:, 2]], axis=1)
+class _Stacked:
+    """3-vectors as (3,) arrays and 3x3 matrices as (3, 3) arrays, products by einsum: few,
+    wide operations (the CPU's form for longer chains). Only static methods: a namespace that
+    `lagrangian` is written against, as is `_Scalars`."""
+
+    @staticmethod
+    def vector(x):
+        return x
+
+    matrix = vector
+
+    @staticmethod
+    def zero(dtype):
+        return jnp.zeros(3, dtype)
+
+    @staticmethod
+    def add(a, b):
+        return a + b
+
+    @staticmethod
+    def plus_z(a, s):
+        return a.at[2].add(s)
+
+    @staticmethod
+    def scaled_column(R, k, s):
+        return R[:, k] * s
+
+    @staticmethod
+    def cross(a, b):
+        return jnp.cross(a, b)
+
+    @staticmethod
+    def dot(a, b):
+        return jnp.einsum("i,i->", a, b)
+
+    @staticmethod
+    def mv(A, x):
+        return jnp.einsum("ij,j->i", A, x)
+
+    @staticmethod
+    def mtv(A, x):
+        return jnp.einsum("ji,j->i", A, x)
+
+    @staticmethod
+    def turned(R, c, s):
+        """$R\\, R_z$ for a constant R and the rotation $R_z$ about z by the angle with cosine
+        c and sine s: a mix of R's first two columns. Formed once per state and joint, then
+        applied to every vector that crosses the joint (measured faster than rotating each
+        vector by R and then by $R_z$: CPU, arm6, vmap 1024, forward dynamics 5.5 -> 3.8 us
+        per state)."""
+        return jnp.stack([R[:, 0] * c + R[:, 1] * s, R[:, 1] * c - R[:, 0] * s, R[:, 2]], axis=1)
+
+
+def _is_zero(x) -> bool:
+    return type(x) is float and x == 0.0
+
+
+def _sum(*terms):
+    """The sum of `terms`, skipping the Python 0.0 that stands for a zero known at trace time
+    (the base at rest): no operation is emitted for it."""
+    live = [t for t in terms if not _is_zero(t)]
+    total = live[0] if live else 0.0
+    for t in live[1:]:
+        total = total + t
+    return total
+
+
+def _prod(a, b):
+    return 0.0 if _is_zero(a) or _is_zero(b) else a * b
+
+
+def _diff(a, b):
+    if _is_zero(b):
+        return a
+    return -b if _is_zero(a) else a - b
+
+
+class _Scalars:
+    """3-vectors as tuples of 3 scalars and 3x3 matrices as row tuples: every operation is
+    elementwise over the batch, with no stacking, slicing or reduction, so XLA fuses a whole
+    sweep and its derivatives into a few loops (the GPU's form, and the CPU's for short
+    chains). Components known to be zero at trace time are Python 0.0 and cost nothing."""
+
+    @staticmethod
+    def vector(x):
+        return (x[0], x[1], x[2])
+
+    @staticmethod
+    def matrix(A):
+        return tuple((A[r, 0], A[r, 1], A[r, 2]) for r in range(3))
+
+    @staticmethod
+    def zero(dtype):
+        return (0.0, 0.0, 0.0)
+
+    @staticmethod
+    def add(a, b):
+        return tuple(_sum(x, y) for x, y in zip(a, b, strict=True))
+
+    @staticmethod
+    def plus_z(a, s):
+        return (a[0], a[1], _sum(a[2], s))
+
+    @staticmethod
+    def scaled_column(R, k, s):
+        return tuple(_prod(row[k], s) for row in R)
+
+    @staticmethod
+    def cross(a, b):
+        return (
+            _diff(_prod(a[1], b[2]), _prod(a[2], b[1])),
+            _diff(_prod(a[2], b[0]), _prod(a[0], b[2])),
+            _diff(_prod(a[0], b[1]), _prod(a[1], b[0])),
+        )
+
+    @staticmethod
+    def dot(a, b):
+        return _sum(*(_prod(x, y) for x, y in zip(a, b, strict=True)))
+
+    @staticmethod
+    def mv(A, x):
+        return tuple(_Scalars.dot(row, x) for row in A)
+
+    @staticmethod
+    def mtv(A, x):
+        return tuple(_sum(*(_prod(A[k][j], x[k]) for k in range(3))) for j in range(3))
+
+    @staticmethod
+    def turned(R, c, s):
+        """`_Stacked.turned`, row by row."""
+        return tuple((r[0] * c + r[1] * s, r[1] * c - r[0] * s, r[2]) for r in R)
 
 
 def lagrangian(chain: Chain, q, qd) -> jax.Array:
@@ -661,40 +784,40 @@ def lagrangian(chain: Chain, q, qd) -> jax.Array:
     along gravity $g \\cdot o_i = g \\cdot o_{i-1} + \\gamma_{i-1} \\cdot p_i$.
 
     Only vectors travel down the chain: per state and joint there is one mix of two columns of
-    a constant rotation (`_turned`; the constants are `joint_frames`, computed once per chain)
+    a constant rotation (`turned`; the constants are `joint_frames`, computed once per chain)
     and no product of 3x3 matrices, which makes this L and its derivatives several times
     cheaper than composing link poses in the space frame (`forward_pass`, kept for the
-    kinematics functions).
+    kinematics functions). The sweep is written once against a small vector algebra, in one
+    of two representations chosen at trace time (`_scalar_sweep`): stacked (3,) arrays or
+    scalar components.
     """
+    V = _Scalars if _scalar_sweep(chain) else _Stacked
     frames = joint_frames(chain)
     cos, sin = jnp.cos(q), jnp.sin(q)
-    z = jnp.zeros(3, chain.dtype).at[2].set(1.0)
-    w = v = None  # the base is at rest
-    gamma, height = chain.gravity, 0.0
+    w = v = V.zero(chain.dtype)  # the base is at rest
+    gamma, height = V.vector(chain.gravity), 0.0
     K = P = 0.0
     for i, joint_type in enumerate(chain.joint_types):
-        R, p, com = frames.rotation[i], frames.offset[i], frames.com[i]
+        R, p = V.matrix(frames.rotation[i]), V.vector(frames.offset[i])
         if joint_type == REVOLUTE:
-            R = _turned(R, cos[i], sin[i])
+            R = V.turned(R, cos[i], sin[i])
         else:
-            p = p + R[:, 2] * q[i]
-        # R now takes frame i's axes to frame i-1's: _mtv(R, x) is x in frame i's axes
-        height = height + _dot(gamma, p)
-        gamma = _mtv(R, gamma)
-        if w is None:
-            w = jnp.zeros(3, chain.dtype)
-            v = jnp.zeros(3, chain.dtype)
-        else:
-            v = _mtv(R, v + jnp.cross(w, p))
-            w = _mtv(R, w)
+            p = V.add(p, V.scaled_column(R, 2, q[i]))
+        # R now takes frame i's axes to frame i-1's: V.mtv(R, x) is x in frame i's axes
+        height = _sum(height, V.dot(gamma, p))
+        gamma = V.mtv(R, gamma)
+        v = V.mtv(R, V.add(v, V.cross(w, p)))
+        w = V.mtv(R, w)
         if joint_type == REVOLUTE:
-            w = w + z * qd[i]
+            w = V.plus_z(w, qd[i])
         else:
-            v = v + z * qd[i]
-        v_com = v + jnp.cross(w, com)
+            v = V.plus_z(v, qd[i])
+        com = V.vector(frames.com[i])
+        v_com = V.add(v, V.cross(w, com))
         m = chain.mass[i]
-        K = K + 0.5 * (m * _dot(v_com, v_com) + _dot(w, _mv(frames.inertia[i], w)))
-        P = P - m * (height + _dot(gamma, com))
+        w_inertia = V.dot(w, V.mv(V.matrix(frames.inertia[i]), w))
+        K = K + 0.5 * (m * V.dot(v_com, v_com) + w_inertia)
+        P = P - m * _sum(height, V.dot(gamma, com))
     return K - P
 
 
