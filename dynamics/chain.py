@@ -496,15 +496,19 @@ def _elementwise() -> bool:
     return jax.default_backend() != "cpu"
 
 
+# The Lagrangian's sweep in scalar components (`_Scalars`) or stacked arrays (`_Stacked`).
+# Measured (benchmarks/RESULTS-rollout.md, session 4), batched PID rollouts in scalars: H100
+# two-link 1.4x and arm6 1.9x faster, but arm6 compiles 2.7x longer (rollout 17 s, gradients
+# 27-39 s); CPU two-link 3.6-5x faster, arm6 10% slower, and with XLA's CPU fusion emitters
+# (jaxlib 0.10) arm6's vmapped M and h alone collapse to ~0.8 ms per state. Default (None):
+# scalars on GPU and for CPU chains of up to 3 joints; True or False forces a form (read at
+# trace time, so set it before the first call; False for short compiles of long chains).
+SCALAR_SWEEP: bool | None = None
+
+
 def _scalar_sweep(chain: Chain) -> bool:
-    """Whether `lagrangian` runs on 3-vectors as scalar components (`_Scalars`) rather than as
-    stacked arrays (`_Stacked`): on the elementwise backends (GPU), and on the CPU for chains
-    of up to 3 joints. Measured (benchmarks/RESULTS-rollout.md, session 4), batched PID
-    rollouts: H100 two-link 1.4x and arm6 1.9x faster in scalars; CPU two-link 3.6-5x faster,
-    but arm6 10% slower, and with XLA's CPU fusion emitters (jaxlib 0.10) its vmapped M and h
-    alone collapse to ~0.8 ms per state. `ELEMENTWISE_PRODUCTS` forces either form."""
-    if ELEMENTWISE_PRODUCTS is not None:
-        return ELEMENTWISE_PRODUCTS
+    if SCALAR_SWEEP is not None:
+        return SCALAR_SWEEP
     return jax.default_backend() != "cpu" or chain.n_dof <= 3
 
 
