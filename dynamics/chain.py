@@ -497,19 +497,21 @@ def _elementwise() -> bool:
 
 
 # The Lagrangian's sweep in scalar components (`_Scalars`) or stacked arrays (`_Stacked`).
-# Measured (benchmarks/RESULTS-rollout.md, session 4), batched PID rollouts in scalars: H100
-# two-link 1.4x and arm6 1.9x faster, but arm6 compiles 2.7x longer (rollout 17 s, gradients
-# 27-39 s); CPU two-link 3.6-5x faster, arm6 10% slower, and with XLA's CPU fusion emitters
-# (jaxlib 0.10) arm6's vmapped M and h alone collapse to ~0.8 ms per state. Default (None):
-# scalars on GPU and for CPU chains of up to 3 joints; True or False forces a form (read at
-# trace time, so set it before the first call; False for short compiles of long chains).
+# Measured (benchmarks/RESULTS-rollout.md, session 4), batched PID rollouts in scalars: CPU
+# two-link 4.8-6.5x and H100 two-link 1.4x faster, at the same compile time; but the 6-joint
+# arm is 10% slower on the CPU (and with XLA's CPU fusion emitters of jaxlib 0.10 its vmapped
+# M and h alone collapse to ~0.8 ms per state), and on the H100 1.9x faster but 3x longer to
+# compile (rollout 17 s instead of 5-6 s, gradients 27-39 s): slower end to end for a
+# one-off batch, faster for long tuning runs. Default (None): scalars for chains of up to 3
+# joints; True or False forces a form (read at trace time, so set it before the first call;
+# True for the highest GPU throughput on long chains).
 SCALAR_SWEEP: bool | None = None
 
 
 def _scalar_sweep(chain: Chain) -> bool:
     if SCALAR_SWEEP is not None:
         return SCALAR_SWEEP
-    return jax.default_backend() != "cpu" or chain.n_dof <= 3
+    return chain.n_dof <= 3
 
 
 def _mv(A, x):
@@ -642,7 +644,8 @@ def joint_frames(chain: Chain) -> JointFrames:
 
 class _Stacked:
     """3-vectors as (3,) arrays and 3x3 matrices as (3, 3) arrays, products by einsum: few,
-    wide operations (the CPU's form for longer chains). Only static methods: a namespace that
+    wide operations (the form for longer chains). A vector known to be zero at trace time (the
+    base at rest) is the Python 0.0, and costs nothing. Only static methods: a namespace that
     `lagrangian` is written against, as is `_Scalars`."""
 
     @staticmethod
@@ -652,16 +655,16 @@ class _Stacked:
     matrix = vector
 
     @staticmethod
-    def zero(dtype):
-        return jnp.zeros(3, dtype)
+    def zero():
+        return 0.0
 
     @staticmethod
     def add(a, b):
-        return a + b
+        return _sum(a, b)
 
     @staticmethod
     def plus_z(a, s):
-        return a.at[2].add(s)
+        return _sum(a, jnp.zeros(3, s.dtype).at[2].set(1.0) * s)
 
     @staticmethod
     def scaled_column(R, k, s):
@@ -669,19 +672,19 @@ class _Stacked:
 
     @staticmethod
     def cross(a, b):
-        return jnp.cross(a, b)
+        return 0.0 if _is_zero(a) or _is_zero(b) else jnp.cross(a, b)
 
     @staticmethod
     def dot(a, b):
-        return jnp.einsum("i,i->", a, b)
+        return 0.0 if _is_zero(a) or _is_zero(b) else jnp.einsum("i,i->", a, b)
 
     @staticmethod
     def mv(A, x):
-        return jnp.einsum("ij,j->i", A, x)
+        return 0.0 if _is_zero(x) else jnp.einsum("ij,j->i", A, x)
 
     @staticmethod
     def mtv(A, x):
-        return jnp.einsum("ji,j->i", A, x)
+        return 0.0 if _is_zero(x) else jnp.einsum("ji,j->i", A, x)
 
     @staticmethod
     def turned(R, c, s):
@@ -720,8 +723,8 @@ def _diff(a, b):
 class _Scalars:
     """3-vectors as tuples of 3 scalars and 3x3 matrices as row tuples: every operation is
     elementwise over the batch, with no stacking, slicing or reduction, so XLA fuses a whole
-    sweep and its derivatives into a few loops (the GPU's form, and the CPU's for short
-    chains). Components known to be zero at trace time are Python 0.0 and cost nothing."""
+    sweep and its derivatives into a few loops (the form for short chains). Components known
+    to be zero at trace time are Python 0.0 and cost nothing."""
 
     @staticmethod
     def vector(x):
@@ -732,7 +735,7 @@ class _Scalars:
         return tuple((A[r, 0], A[r, 1], A[r, 2]) for r in range(3))
 
     @staticmethod
-    def zero(dtype):
+    def zero():
         return (0.0, 0.0, 0.0)
 
     @staticmethod
@@ -798,7 +801,7 @@ def lagrangian(chain: Chain, q, qd) -> jax.Array:
     V = _Scalars if _scalar_sweep(chain) else _Stacked
     frames = joint_frames(chain)
     cos, sin = jnp.cos(q), jnp.sin(q)
-    w = v = V.zero(chain.dtype)  # the base is at rest
+    w = v = V.zero()  # the base is at rest
     gamma, height = V.vector(chain.gravity), 0.0
     K = P = 0.0
     for i, joint_type in enumerate(chain.joint_types):

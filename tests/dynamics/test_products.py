@@ -1,6 +1,6 @@
 """The chain's small products have two forms (einsum on CPU, broadcast multiply-adds on other
 backends: `chain.ELEMENTWISE_PRODUCTS`) and its Lagrangian sweep two representations (stacked
-arrays, scalar components: `chain.SCALAR_SWEEP`), chosen by backend and chain length; each
+arrays, scalar components: `chain.SCALAR_SWEEP`), chosen by backend and by chain length; each
 pair gives the same kinematics or dynamics, and the same parameter gradients. CI runs on CPU,
 so the GPU forms are checked here by forcing them."""
 
@@ -68,4 +68,40 @@ def test_default_forms_follow_the_backend(monkeypatch):
     on_gpu = jax.default_backend() != "cpu"
     assert chain_module._elementwise() is on_gpu
     assert chain_module._scalar_sweep(random_chain(3, seed=0)) is True
-    assert chain_module._scalar_sweep(random_chain(6, seed=0)) is on_gpu
+    assert chain_module._scalar_sweep(random_chain(6, seed=0)) is False
+
+
+PRISMATIC_FIRST = """
+<mujoco><option gravity="0 0 -9.81"><flag contact="disable"/></option><worldbody>
+  <body name="a"><joint name="j0" type="slide" axis="0.3 0 1"/>
+    <geom type="sphere" size="0.1" mass="1.5"/>
+    <body name="b" pos="0.2 0.1 0"><joint name="j1" type="hinge" axis="0 1 0"/>
+      <geom type="capsule" fromto="0 0 0 0.4 0 0" size="0.05" mass="0.7"/>
+      <body name="c" pos="0.4 0 0"><joint name="j2" type="slide" axis="1 0 0"/>
+        <geom type="box" size="0.05 0.05 0.05" mass="0.3"/>
+      </body>
+    </body>
+  </body>
+</worldbody></mujoco>
+"""
+
+
+@pytest.mark.parametrize("scalar", [False, True])
+def test_a_chain_that_starts_with_a_slide_matches_mujoco_in_both_sweeps(monkeypatch, scalar):
+    # the first link's twist is a pure translation: the sweeps' trace-time zeros differ there
+    import mujoco
+
+    from lagrax.dynamics import from_mjcf
+
+    monkeypatch.setattr(chain_module, "SCALAR_SWEEP", scalar)
+    system = from_mjcf(PRISMATIC_FIRST)
+    q, qd = np.array([0.1, 0.4, -0.2]), np.array([0.3, -0.5, 0.7])
+    m = mujoco.MjModel.from_xml_string(PRISMATIC_FIRST)
+    d = mujoco.MjData(m)
+    d.qpos[:], d.qvel[:] = q, qd
+    mujoco.mj_forward(m, d)
+    M = np.zeros((3, 3))
+    mujoco.mj_fullM(m, d, M)
+    ours = jax.jit(_dynamics)(system, jnp.asarray(q), jnp.asarray(qd), jnp.zeros(3))
+    np.testing.assert_allclose(ours[0], M, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(ours[1], d.qfrc_bias, rtol=0, atol=1e-12)
