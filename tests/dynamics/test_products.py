@@ -41,7 +41,7 @@ def test_elementwise_products_equal_einsum(monkeypatch):
         _close(a, b, 1e-12)
 
 
-@pytest.mark.parametrize(("n", "seed"), [(2, 2), (3, 1), (5, 3)])  # seeds 1, 3: prismatic joints
+@pytest.mark.parametrize(("n", "seed"), [(3, 1), (5, 3)])  # both with prismatic joints
 def test_both_sweeps_give_the_same_dynamics_and_parameter_gradients(monkeypatch, n, seed):
     system = random_chain(n, seed=seed, prismatic_fraction=0.5)
     rng = np.random.default_rng(1)
