@@ -202,6 +202,18 @@ def _initial_state(system, controller, reference, q0, qd0):
 # ------------------------------------------------------------------------------------------
 
 
+def _accepted(x, bound: float):
+    """() bool: every component of the (n,) state x is finite and within +-bound.
+
+    Written elementwise, one component at a time, not as reductions over n: a reduction ends
+    an XLA fusion, so `jnp.all`/`jnp.max` here split a batched cycle into extra kernels
+    (GPU launches; on the CPU, extra loops over the batch). `|x| <= bound` is already False
+    for NaN and +-inf when the bound is finite.
+    """
+    within = jnp.isfinite(x) if np.isinf(bound) else jnp.abs(x) <= bound
+    return functools.reduce(jnp.logical_and, [within[i] for i in range(x.shape[0])])
+
+
 def _init_carry(controller, q0, qd0, key) -> _Carry:
     state = controller.init(q0, qd0, key=key)
     return _Carry(q0, qd0, state, jnp.zeros((), bool), jnp.full((), -1, jnp.int32))
@@ -226,12 +238,7 @@ def _advance(system, controller, reference, carry: _Carry, k0, cfg: _Config, ste
         qn, qdn = integrators.integrate(
             system, carry.q, carry.qd, tau, dt, integrator=cfg.integrator, substeps=cfg.substeps
         )
-        ok = (
-            jnp.all(jnp.isfinite(qn))
-            & jnp.all(jnp.isfinite(qdn))
-            & (jnp.max(jnp.abs(qn)) <= cfg.bound)
-            & (jnp.max(jnp.abs(qdn)) <= cfg.bound)
-        )
+        ok = _accepted(qn, cfg.bound) & _accepted(qdn, cfg.bound)
         bad = carry.diverged | ~ok
         # Double where, in the carry: once diverged, the next cycles start from rest at
         # q = 0 (finite dynamics for any physical chain), so the discarded computations stay

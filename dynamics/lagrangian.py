@@ -164,14 +164,20 @@ def _mass_matrix_at(system, q, qd):
     return jax.jacfwd(jax.grad(L, argnums=1), argnums=1)(q, qd)
 
 
-def _d_dt_momentum(system, q, qd, qdd):
+def _d_dt_momentum(system, q, qd, qdd=None):
     """$\\frac{d}{dt} \\partial_{\\dot q} L$ along $(\\dot q, \\ddot q)$, and $\\partial_q L$:
     one JVP of $\\nabla L = (\\partial_q L, \\partial_{\\dot q} L)$ in the direction
     $(\\dot q, \\ddot q)$, whose tangent's second half is
-    $(\\partial_q \\partial_{\\dot q} L)\\, \\dot q + (\\partial^2_{\\dot q} L)\\, \\ddot q$."""
-    (dL_dq, _), (_, d_dt) = jax.jvp(
-        jax.grad(_lagrangian_function(system), argnums=(0, 1)), (q, qd), (qd, qdd)
-    )
+    $(\\partial_q \\partial_{\\dot q} L)\\, \\dot q + (\\partial^2_{\\dot q} L)\\, \\ddot q$.
+
+    `qdd=None` is $\\ddot q = 0$ as a symbolic zero (the bias): the JVP is then in q alone and
+    pushes no tangent through the velocities. (With an array of zeros XLA folds most of that
+    work away, but not all: 36 flops of arm6's 5.1k per state.)"""
+    grad = jax.grad(_lagrangian_function(system), argnums=(0, 1))
+    if qdd is None:
+        (dL_dq, _), (_, d_dt) = jax.jvp(lambda q: grad(q, qd), (q,), (qd,))
+    else:
+        (dL_dq, _), (_, d_dt) = jax.jvp(grad, (q, qd), (qd, qdd))
     return d_dt, dL_dq
 
 
@@ -205,7 +211,7 @@ def gravity(system, q) -> jax.Array:
 
 
 def _bias(system, q, qd):
-    d_dt, dL_dq = _d_dt_momentum(system, q, qd, jnp.zeros_like(qd))
+    d_dt, dL_dq = _d_dt_momentum(system, q, qd)
     return d_dt - dL_dq
 
 

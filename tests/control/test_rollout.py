@@ -129,6 +129,27 @@ def test_unstable_gains_are_flagged_exactly_and_the_rest_are_right(pid, ref):
         np.testing.assert_allclose(batch.q[i], single.q, rtol=1e-13, atol=1e-13)
 
 
+@pytest.mark.parametrize("bound", [0.2, 0.45])
+def test_the_bound_flags_the_first_state_beyond_it(pid, ref, bound):
+    # The loop's acceptance test (component by component, not a reduction) against the same
+    # closed loop run with the default bound: the first state with some |q_i| or |qd_i| above
+    # the bound is rejected, every state before it is kept.
+    free = rollout(CHEAP, pid, ref, jnp.zeros(2), steps=STEPS)
+    beyond = np.max(np.abs(np.concatenate([free.q, free.qd], axis=1)), axis=1) > bound
+    assert beyond.any() and not beyond[0]
+    k = int(np.argmax(beyond))
+    bounded = rollout(CHEAP, pid, ref, jnp.zeros(2), steps=STEPS, bound=bound)
+    assert bool(bounded.diverged) and int(bounded.diverged_step) == k
+    np.testing.assert_array_equal(bounded.q[:k], free.q[:k])
+
+
+def test_an_infinite_bound_still_flags_non_finite_states(pid, ref):
+    unstable = pid.replace(kd=jnp.array([1200.0, 2400.0]))
+    free = rollout(CHEAP, unstable, ref, jnp.zeros(2), steps=3000, bound=float("inf"))
+    assert bool(free.diverged) and int(free.diverged_step) > 0
+    assert bool(jnp.all(jnp.isfinite(free.q))) and bool(jnp.all(jnp.isfinite(free.tau)))
+
+
 def test_gradient_of_a_batch_with_a_diverged_member_is_finite(pid, ref):
     kd = jnp.array([KD, [120.0, 3000.0]])
 
