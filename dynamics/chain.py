@@ -655,6 +655,11 @@ class _Stacked:
     matrix = vector
 
     @staticmethod
+    def cos_sin(q):
+        """cos and sin of the (n,) joint positions, each one (n,) array."""
+        return jnp.cos(q), jnp.sin(q)
+
+    @staticmethod
     def zero():
         return 0.0
 
@@ -735,6 +740,13 @@ class _Scalars:
         return tuple((A[r, 0], A[r, 1], A[r, 2]) for r in range(3))
 
     @staticmethod
+    def cos_sin(q):
+        """cos and sin of each joint position; q is an (n,) array or a tuple of n scalars (the
+        component form of `lagrangian._components`)."""
+        n = len(q)
+        return [jnp.cos(q[i]) for i in range(n)], [jnp.sin(q[i]) for i in range(n)]
+
+    @staticmethod
     def zero():
         return (0.0, 0.0, 0.0)
 
@@ -796,11 +808,12 @@ def lagrangian(chain: Chain, q, qd) -> jax.Array:
     cheaper than composing link poses in the space frame (`forward_pass`, kept for the
     kinematics functions). The sweep is written once against a small vector algebra, in one
     of two representations chosen at trace time (`_scalar_sweep`): stacked (3,) arrays or
-    scalar components.
+    scalar components. In scalar components q and qd may also be tuples of n scalars (the
+    form `lagrax.dynamics.lagrangian` differentiates short chains in).
     """
     V = _Scalars if _scalar_sweep(chain) else _Stacked
     frames = joint_frames(chain)
-    cos, sin = jnp.cos(q), jnp.sin(q)
+    cos, sin = V.cos_sin(q)
     w = v = V.zero()  # the base is at rest
     gamma, height = V.vector(chain.gravity), 0.0
     K = P = 0.0

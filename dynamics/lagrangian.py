@@ -137,6 +137,50 @@ def _lagrangian(system, q, qd):
     return _lagrangian_function(system)(q, qd)
 
 
+def _components(system, x):
+    """The (n,) array x in the form the system's L is differentiated in.
+
+    For a chain of up to `_COMPONENTS_MAX_DOF` joints whose sweep runs in scalar components
+    (`chain._scalar_sweep`), a tuple of n scalars. Gradients and tangents then come out as
+    scalars too, where with an array each gradient is scattered into an (n,) array that the
+    next step slices again, and M's columns are batched tangents: in the component form a
+    batched two-link cycle fuses into fewer, smaller loops (benchmarks/RESULTS-rollout.md).
+    Other systems: x itself. `_array` converts back.
+    """
+    if (
+        isinstance(system, chain.Chain)
+        and system.n_dof <= _COMPONENTS_MAX_DOF
+        and chain._scalar_sweep(system)
+    ):
+        return tuple(x[i] for i in range(x.shape[0]))
+    return x
+
+
+# Longer chains stay arrays even in the scalar sweep (`chain.SCALAR_SWEEP = True`): XLA's
+# compile time of their parameter gradients explodes in the component form (a 5-joint
+# chain's forward dynamics: 350 s on the 2-core CPU), and 3 joints already take 31 s there
+# instead of 23 s.
+_COMPONENTS_MAX_DOF = 3
+
+
+def _array(x):
+    """An (n,) or (n, n) array from the component form (tuples of scalars, or of rows)."""
+    if not isinstance(x, tuple):
+        return x
+    return jnp.stack([_array(c) for c in x])
+
+
+def _minus(a, b):
+    """a - b for two (n,) vectors, each an array or in the component form (then a tuple)."""
+    if isinstance(a, tuple) or isinstance(b, tuple):
+        return tuple(a[i] - b[i] for i in range(len(b)))
+    return a - b
+
+
+def _zeros(x):
+    return jax.tree_util.tree_map(jnp.zeros_like, x)
+
+
 @_public
 def kinetic_energy(system, q, qd) -> jax.Array:
     """Kinetic energy $K(q, \\dot q) = \\tfrac12 \\dot q^T M(q) \\dot q$, a scalar (J)."""
@@ -145,7 +189,7 @@ def kinetic_energy(system, q, qd) -> jax.Array:
 
 
 def _potential(system, q):
-    return -_lagrangian(system, q, jnp.zeros_like(q))  # P = -L(q, 0): K vanishes at rest
+    return -_lagrangian(system, q, _zeros(q))  # P = -L(q, 0): K vanishes at rest
 
 
 @_public
@@ -160,8 +204,19 @@ def _mass_matrix_at(system, q, qd):
     # but a reverse-mode gradient through it (a rollout's, with respect to gains or masses)
     # cost 3x more on arm6, and on the GPU it was slower throughout
     # (benchmarks/RESULTS-dynamics.md), so this one is kept.
-    L = _lagrangian_function(system)
-    return jax.jacfwd(jax.grad(L, argnums=1), argnums=1)(q, qd)
+    grad = jax.grad(_lagrangian_function(system), argnums=1)
+    if not isinstance(qd, tuple):
+        return jax.jacfwd(grad, argnums=1)(q, qd)
+    # The component form (`_components`): column j is one JVP in qd_j alone (every other
+    # velocity's tangent a symbolic zero); M as a tuple of rows.
+    def column(j):
+        def in_qd_j(x):
+            return grad(q, qd[:j] + (x,) + qd[j + 1 :])
+
+        return jax.jvp(in_qd_j, (qd[j],), (jnp.ones_like(qd[j]),))[1]
+
+    columns = [column(j) for j in range(len(qd))]
+    return tuple(tuple(c[i] for c in columns) for i in range(len(qd)))
 
 
 def _d_dt_momentum(system, q, qd, qdd=None):
@@ -172,7 +227,8 @@ def _d_dt_momentum(system, q, qd, qdd=None):
 
     `qdd=None` is $\\ddot q = 0$ as a symbolic zero (the bias): the JVP is then in q alone and
     pushes no tangent through the velocities. (With an array of zeros XLA folds most of that
-    work away, but not all: 36 flops of arm6's 5.1k per state.)"""
+    work away, but not all: 36 flops of arm6's 5.1k per state.) The vectors are arrays or all
+    in the component form (`_components`), and so are the results."""
     grad = jax.grad(_lagrangian_function(system), argnums=(0, 1))
     if qdd is None:
         (dL_dq, _), (_, d_dt) = jax.jvp(lambda q: grad(q, qd), (q,), (qd,))
@@ -192,8 +248,8 @@ def mass_matrix(system, q) -> jax.Array:
         [[3. 1.]
          [1. 1.]]
     """
-    q = _state(system, q)
-    return _mass_matrix_at(system, q, jnp.zeros_like(q))
+    x = _components(system, _state(system, q))
+    return _array(_mass_matrix_at(system, x, _zeros(x)))
 
 
 @_public
@@ -206,13 +262,13 @@ def gravity(system, q) -> jax.Array:
         >>> print(gravity(arm, jnp.zeros(2)).round(4))  # [(m1 + m2) g l1 + m2 g l2, m2 g l2]
         [49.05 19.62]
     """
-    q = _state(system, q)
-    return jax.grad(functools.partial(_potential, system))(q)
+    x = _components(system, _state(system, q))
+    return _array(jax.grad(functools.partial(_potential, system))(x))
 
 
 def _bias(system, q, qd):
     d_dt, dL_dq = _d_dt_momentum(system, q, qd)
-    return d_dt - dL_dq
+    return _minus(d_dt, dL_dq)
 
 
 @_public
@@ -230,7 +286,7 @@ def bias(system, q, qd) -> jax.Array:
         [0. 1.]
     """
     q, qd = _state(system, q, qd)
-    return _bias(system, q, qd)
+    return _array(_bias(system, _components(system, q), _components(system, qd)))
 
 
 @_public
@@ -264,17 +320,20 @@ def cholesky_solve(M, b):
 
     For the small n of manipulators the factorisation is unrolled in Python (static n), which
     XLA fuses into straight-line code; under `vmap` that is far faster than a batched LAPACK
-    call. Larger systems use `jax.scipy.linalg.cho_solve`.
+    call. Larger systems use `jax.scipy.linalg.cho_solve`. M and b may also be given by their
+    entries (a tuple of rows of scalars, a tuple of scalars); x is an (n,) array.
     """
-    n = M.shape[-1]
+    n = len(b)
     if n > 12:
-        return jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(M, lower=True), b)
+        return jax.scipy.linalg.cho_solve(
+            jax.scipy.linalg.cho_factor(_array(M), lower=True), _array(b)
+        )
     Lf = [[None] * n for _ in range(n)]
     for j in range(n):
-        d = M[j, j] - sum(Lf[j][k] ** 2 for k in range(j))
+        d = M[j][j] - sum(Lf[j][k] ** 2 for k in range(j))
         Lf[j][j] = jnp.sqrt(d)
         for i in range(j + 1, n):
-            Lf[i][j] = (M[i, j] - sum(Lf[i][k] * Lf[j][k] for k in range(j))) / Lf[j][j]
+            Lf[i][j] = (M[i][j] - sum(Lf[i][k] * Lf[j][k] for k in range(j))) / Lf[j][j]
     y = [None] * n
     for i in range(n):  # L y = b
         y[i] = (b[i] - sum(Lf[i][k] * y[k] for k in range(i))) / Lf[i][i]
@@ -334,10 +393,10 @@ def forward_dynamics(system, q, qd, tau) -> jax.Array:
     """
     q, qd = _state(system, q, qd)
     tau = _checks.vector(system, tau, "tau")
-    M = _mass_matrix_at(system, q, qd)
-    rhs = tau - _bias(system, q, qd)
+    x, v = _components(system, q), _components(system, qd)
+    rhs = _minus(tau, _bias(system, x, v))
     f = _friction(system, qd)
-    return cholesky_solve(M, rhs if f is None else rhs - f)
+    return cholesky_solve(_mass_matrix_at(system, x, v), rhs if f is None else _minus(rhs, f))
 
 
 @_public
@@ -355,7 +414,8 @@ def inverse_dynamics(system, q, qd, qdd) -> jax.Array:
     """
     q, qd = _state(system, q, qd)
     qdd = _checks.vector(system, qdd, "qdd")
-    d_dt, dL_dq = _d_dt_momentum(system, q, qd, qdd)
-    tau = d_dt - dL_dq
+    x, v, a = (_components(system, y) for y in (q, qd, qdd))
+    d_dt, dL_dq = _d_dt_momentum(system, x, v, a)
+    tau = _array(_minus(d_dt, dL_dq))
     f = _friction(system, qd)
     return tau if f is None else tau + f

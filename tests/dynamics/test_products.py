@@ -14,10 +14,18 @@ from lagrax.dynamics import lagrangian, random_chain
 
 
 def _dynamics(system, q, qd, tau):
-    # the unjitted internals under a fresh jit, so each form is traced anew
-    M = lagrangian._mass_matrix_at(system, q, qd)
-    h = lagrangian._bias(system, q, qd)
-    return M, h, lagrangian.cholesky_solve(M, tau - h)
+    # the public functions' unjitted bodies under a fresh jit, so each form is traced anew
+    # (the scalar sweep differentiates in scalar components, `lagrangian._components`)
+    return tuple(
+        getattr(lagrangian, name).__wrapped__(system, *args)
+        for name, args in (
+            ("mass_matrix", (q,)),
+            ("gravity", (q,)),
+            ("bias", (q, qd)),
+            ("forward_dynamics", (q, qd, tau)),
+            ("inverse_dynamics", (q, qd, tau)),
+        )
+    )
 
 
 def _kinematics(system, q):
@@ -48,8 +56,9 @@ def test_both_sweeps_give_the_same_dynamics_and_parameter_gradients(monkeypatch,
     q, qd, tau = (jnp.asarray(rng.normal(size=(8, n))) for _ in range(3))
 
     def loss(system):
-        M, h, qdd = jax.vmap(_dynamics, in_axes=(None, 0, 0, 0))(system, q, qd, tau)
-        return jnp.sum(qdd**2) + jnp.sum(M) + jnp.sum(h)
+        # through qdd = M^-1 (tau - h): the gradients of M and h in one compile
+        fd = jax.vmap(lagrangian.forward_dynamics.__wrapped__, in_axes=(None, 0, 0, 0))
+        return jnp.sum(fd(system, q, qd, tau) ** 2)
 
     results = {}
     for scalar in (False, True):
@@ -69,6 +78,16 @@ def test_default_forms_follow_the_backend(monkeypatch):
     assert chain_module._elementwise() is on_gpu
     assert chain_module._scalar_sweep(random_chain(3, seed=0)) is True
     assert chain_module._scalar_sweep(random_chain(6, seed=0)) is False
+
+
+def test_short_scalar_sweeps_are_differentiated_in_components(monkeypatch):
+    x = jnp.zeros(3)
+    monkeypatch.setattr(chain_module, "SCALAR_SWEEP", None)
+    assert isinstance(lagrangian._components(random_chain(3, seed=0), x), tuple)
+    monkeypatch.setattr(chain_module, "SCALAR_SWEEP", False)
+    assert lagrangian._components(random_chain(3, seed=0), x) is x
+    monkeypatch.setattr(chain_module, "SCALAR_SWEEP", True)  # long chains stay arrays
+    assert lagrangian._components(random_chain(5, seed=0), jnp.zeros(5)).shape == (5,)
 
 
 PRISMATIC_FIRST = """
@@ -104,4 +123,7 @@ def test_a_chain_that_starts_with_a_slide_matches_mujoco_in_both_sweeps(monkeypa
     mujoco.mj_fullM(m, d, M)
     ours = jax.jit(_dynamics)(system, jnp.asarray(q), jnp.asarray(qd), jnp.zeros(3))
     np.testing.assert_allclose(ours[0], M, rtol=0, atol=1e-12)
-    np.testing.assert_allclose(ours[1], d.qfrc_bias, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(ours[2], d.qfrc_bias, rtol=0, atol=1e-12)
+    d.qvel[:] = 0.0
+    mujoco.mj_forward(m, d)
+    np.testing.assert_allclose(ours[1], d.qfrc_bias, rtol=0, atol=1e-12)  # G
