@@ -742,7 +742,7 @@ class _Scalars:
     @staticmethod
     def cos_sin(q):
         """cos and sin of each joint position; q is an (n,) array or a tuple of n scalars (the
-        component form of `lagrangian._components`)."""
+        form of `lagrangian._positions`)."""
         n = len(q)
         return [jnp.cos(q[i]) for i in range(n)], [jnp.sin(q[i]) for i in range(n)]
 
@@ -808,8 +808,8 @@ def lagrangian(chain: Chain, q, qd) -> jax.Array:
     cheaper than composing link poses in the space frame (`forward_pass`, kept for the
     kinematics functions). The sweep is written once against a small vector algebra, in one
     of two representations chosen at trace time (`_scalar_sweep`): stacked (3,) arrays or
-    scalar components. In scalar components q and qd may also be tuples of n scalars (the
-    form `lagrax.dynamics.lagrangian` differentiates short chains in).
+    scalar components. qd may also be a tuple of n scalars, and so may q in scalar components
+    (the forms `lagrax.dynamics.lagrangian` differentiates in: `_velocities`, `_positions`).
     """
     V = _Scalars if _scalar_sweep(chain) else _Stacked
     frames = joint_frames(chain)

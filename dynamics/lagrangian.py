@@ -137,34 +137,55 @@ def _lagrangian(system, q, qd):
     return _lagrangian_function(system)(q, qd)
 
 
-def _components(system, x):
-    """The (n,) array x in the form the system's L is differentiated in.
+def _split(x):
+    return tuple(x[i] for i in range(x.shape[0]))
 
-    For a chain of up to `_COMPONENTS_MAX_DOF` joints whose sweep runs in scalar components
-    (`chain._scalar_sweep`), a tuple of n scalars. Gradients and tangents then come out as
-    scalars too, where with an array each gradient is scattered into an (n,) array that the
-    next step slices again, and M's columns are batched tangents: in the component form a
-    batched two-link cycle fuses into fewer, smaller loops (benchmarks/RESULTS-rollout.md).
-    Other systems: x itself. `_array` converts back.
+
+def _positions(system, q):
+    """q (n,) in the form the system's L is differentiated in: for a chain of up to
+    `_POSITION_COMPONENTS_MAX_DOF` joints whose sweep runs in scalar components
+    (`chain._scalar_sweep`), a tuple of n scalars, else the array itself.
+
+    With scalar inputs the gradients come out as scalars too, where an array's gradient is
+    scattered into an (n,) array that the next step slices again: a batched two-link cycle
+    then fuses into fewer, smaller loops (benchmarks/RESULTS-rollout.md).
     """
     if (
         isinstance(system, chain.Chain)
-        and system.n_dof <= _COMPONENTS_MAX_DOF
+        and system.n_dof <= _POSITION_COMPONENTS_MAX_DOF
         and chain._scalar_sweep(system)
     ):
-        return tuple(x[i] for i in range(x.shape[0]))
-    return x
+        return _split(q)
+    return q
 
 
-# Longer chains stay arrays even in the scalar sweep (`chain.SCALAR_SWEEP = True`): XLA's
-# compile time of their parameter gradients explodes in the component form (a 5-joint
-# chain's forward dynamics: 350 s on the 2-core CPU), and 3 joints already take 31 s there
-# instead of 23 s.
-_COMPONENTS_MAX_DOF = 3
+def _velocities(system, v):
+    """Velocities (or accelerations) (n,) in the form L is differentiated in: for a chain of
+    up to `_VELOCITY_COMPONENTS_MAX_DOF` joints a tuple of n scalars, else the array.
+
+    Then M's column j is one JVP in $\\dot q_j$ alone (`_mass_matrix_at`), in which every other
+    velocity's tangent is a symbolic zero, so the tangent enters the sweep only at joint j:
+    M costs about half the flops of a batched Jacobian (arm6's forward dynamics: 8.9k flops
+    per state instead of 15.8k). A velocity in the form of a chain that keeps q an array is
+    also a tangent of q: `_array` gives it that form.
+    """
+    if isinstance(system, chain.Chain) and system.n_dof <= _VELOCITY_COMPONENTS_MAX_DOF:
+        return _split(v)
+    return v
+
+
+# Measured on the 2-core CPU (benchmarks/RESULTS-dynamics.md, RESULTS-rollout.md). Positions
+# in components: beyond 3 joints XLA's compile time of parameter gradients explodes (a
+# 5-joint scalar-sweep chain's forward dynamics: 350 s), and 3 joints already take 31 s
+# instead of 23 s. Velocities in components: forward dynamics 1.15-1.7x faster for 4-12
+# joints, for a compile time that grows with n^2 instead of n (8 joints: 9.0 s instead of
+# 5.0 s; 12 joints: 20 s instead of 8.5 s).
+_POSITION_COMPONENTS_MAX_DOF = 3
+_VELOCITY_COMPONENTS_MAX_DOF = 8
 
 
 def _array(x):
-    """An (n,) or (n, n) array from the component form (tuples of scalars, or of rows)."""
+    """An (n,) or (n, n) array from the component form (a tuple of scalars, or of rows)."""
     if not isinstance(x, tuple):
         return x
     return jnp.stack([_array(c) for c in x])
@@ -207,8 +228,8 @@ def _mass_matrix_at(system, q, qd):
     grad = jax.grad(_lagrangian_function(system), argnums=1)
     if not isinstance(qd, tuple):
         return jax.jacfwd(grad, argnums=1)(q, qd)
-    # The component form (`_components`): column j is one JVP in qd_j alone (every other
-    # velocity's tangent a symbolic zero); M as a tuple of rows.
+    # Velocities in components (`_velocities`): column j is one JVP in qd_j alone (every
+    # other velocity's tangent a symbolic zero); M as a tuple of rows.
     def column(j):
         def in_qd_j(x):
             return grad(q, qd[:j] + (x,) + qd[j + 1 :])
@@ -227,13 +248,15 @@ def _d_dt_momentum(system, q, qd, qdd=None):
 
     `qdd=None` is $\\ddot q = 0$ as a symbolic zero (the bias): the JVP is then in q alone and
     pushes no tangent through the velocities. (With an array of zeros XLA folds most of that
-    work away, but not all: 36 flops of arm6's 5.1k per state.) The vectors are arrays or all
-    in the component form (`_components`), and so are the results."""
+    work away, but not all: 36 flops of arm6's 5.1k per state.) q is in the form of
+    `_positions`, qd and qdd in that of `_velocities`; d_dt comes in the velocities' form,
+    dL_dq in the positions'."""
     grad = jax.grad(_lagrangian_function(system), argnums=(0, 1))
+    dq = qd if isinstance(q, tuple) else _array(qd)  # qd as a tangent of q
     if qdd is None:
-        (dL_dq, _), (_, d_dt) = jax.jvp(lambda q: grad(q, qd), (q,), (qd,))
+        (dL_dq, _), (_, d_dt) = jax.jvp(lambda q: grad(q, qd), (q,), (dq,))
     else:
-        (dL_dq, _), (_, d_dt) = jax.jvp(grad, (q, qd), (qd, qdd))
+        (dL_dq, _), (_, d_dt) = jax.jvp(grad, (q, qd), (dq, qdd))
     return d_dt, dL_dq
 
 
@@ -248,8 +271,8 @@ def mass_matrix(system, q) -> jax.Array:
         [[3. 1.]
          [1. 1.]]
     """
-    x = _components(system, _state(system, q))
-    return _array(_mass_matrix_at(system, x, _zeros(x)))
+    q = _state(system, q)
+    return _array(_mass_matrix_at(system, _positions(system, q), _velocities(system, jnp.zeros_like(q))))
 
 
 @_public
@@ -262,7 +285,7 @@ def gravity(system, q) -> jax.Array:
         >>> print(gravity(arm, jnp.zeros(2)).round(4))  # [(m1 + m2) g l1 + m2 g l2, m2 g l2]
         [49.05 19.62]
     """
-    x = _components(system, _state(system, q))
+    x = _positions(system, _state(system, q))
     return _array(jax.grad(functools.partial(_potential, system))(x))
 
 
@@ -286,7 +309,7 @@ def bias(system, q, qd) -> jax.Array:
         [0. 1.]
     """
     q, qd = _state(system, q, qd)
-    return _array(_bias(system, _components(system, q), _components(system, qd)))
+    return _array(_bias(system, _positions(system, q), _velocities(system, qd)))
 
 
 @_public
@@ -393,7 +416,7 @@ def forward_dynamics(system, q, qd, tau) -> jax.Array:
     """
     q, qd = _state(system, q, qd)
     tau = _checks.vector(system, tau, "tau")
-    x, v = _components(system, q), _components(system, qd)
+    x, v = _positions(system, q), _velocities(system, qd)
     rhs = _minus(tau, _bias(system, x, v))
     f = _friction(system, qd)
     return cholesky_solve(_mass_matrix_at(system, x, v), rhs if f is None else _minus(rhs, f))
@@ -414,7 +437,7 @@ def inverse_dynamics(system, q, qd, qdd) -> jax.Array:
     """
     q, qd = _state(system, q, qd)
     qdd = _checks.vector(system, qdd, "qdd")
-    x, v, a = (_components(system, y) for y in (q, qd, qdd))
+    x, v, a = _positions(system, q), _velocities(system, qd), _velocities(system, qdd)
     d_dt, dL_dq = _d_dt_momentum(system, x, v, a)
     tau = _array(_minus(d_dt, dL_dq))
     f = _friction(system, qd)

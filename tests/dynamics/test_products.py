@@ -15,7 +15,7 @@ from lagrax.dynamics import lagrangian, random_chain
 
 def _dynamics(system, q, qd, tau):
     # the public functions' unjitted bodies under a fresh jit, so each form is traced anew
-    # (the scalar sweep differentiates in scalar components, `lagrangian._components`)
+    # (in the forms of `lagrangian._positions` and `_velocities`)
     return tuple(
         getattr(lagrangian, name).__wrapped__(system, *args)
         for name, args in (
@@ -49,7 +49,7 @@ def test_elementwise_products_equal_einsum(monkeypatch):
         _close(a, b, 1e-12)
 
 
-@pytest.mark.parametrize(("n", "seed"), [(3, 1), (5, 3)])  # both with prismatic joints
+@pytest.mark.parametrize(("n", "seed"), [(3, 1), (4, 2)])  # both with prismatic joints
 def test_both_sweeps_give_the_same_dynamics_and_parameter_gradients(monkeypatch, n, seed):
     system = random_chain(n, seed=seed, prismatic_fraction=0.5)
     rng = np.random.default_rng(1)
@@ -80,14 +80,17 @@ def test_default_forms_follow_the_backend(monkeypatch):
     assert chain_module._scalar_sweep(random_chain(6, seed=0)) is False
 
 
-def test_short_scalar_sweeps_are_differentiated_in_components(monkeypatch):
-    x = jnp.zeros(3)
+def test_the_forms_chains_are_differentiated_in(monkeypatch):
+    x3, x5, x9 = jnp.zeros(3), jnp.zeros(5), jnp.zeros(9)
     monkeypatch.setattr(chain_module, "SCALAR_SWEEP", None)
-    assert isinstance(lagrangian._components(random_chain(3, seed=0), x), tuple)
+    assert isinstance(lagrangian._positions(random_chain(3, seed=0), x3), tuple)
+    assert lagrangian._positions(random_chain(5, seed=0), x5) is x5
+    assert isinstance(lagrangian._velocities(random_chain(5, seed=0), x5), tuple)
+    assert lagrangian._velocities(random_chain(9, seed=0), x9) is x9
     monkeypatch.setattr(chain_module, "SCALAR_SWEEP", False)
-    assert lagrangian._components(random_chain(3, seed=0), x) is x
-    monkeypatch.setattr(chain_module, "SCALAR_SWEEP", True)  # long chains stay arrays
-    assert lagrangian._components(random_chain(5, seed=0), jnp.zeros(5)).shape == (5,)
+    assert lagrangian._positions(random_chain(3, seed=0), x3) is x3
+    monkeypatch.setattr(chain_module, "SCALAR_SWEEP", True)  # long chains keep q an array
+    assert lagrangian._positions(random_chain(5, seed=0), x5) is x5
 
 
 PRISMATIC_FIRST = """
