@@ -165,7 +165,7 @@ def _velocities(system, v):
 
     Then M's column j is one JVP in $\\dot q_j$ alone (`_mass_matrix_at`), in which every other
     velocity's tangent is a symbolic zero, so the tangent enters the sweep only at joint j:
-    M costs about half the flops of a batched Jacobian (arm6's forward dynamics: 8.9k flops
+    M costs about half the flops of a batched Jacobian (arm6's forward dynamics: 8.7k flops
     per state instead of 15.8k). A velocity in the form of a chain that keeps q an array is
     also a tangent of q: `_array` gives it that form.
     """
@@ -228,6 +228,7 @@ def _mass_matrix_at(system, q, qd):
     grad = jax.grad(_lagrangian_function(system), argnums=1)
     if not isinstance(qd, tuple):
         return jax.jacfwd(grad, argnums=1)(q, qd)
+
     # Velocities in components (`_velocities`): column j is one JVP in qd_j alone (every
     # other velocity's tangent a symbolic zero); M as a tuple of rows.
     def column(j):
@@ -272,7 +273,8 @@ def mass_matrix(system, q) -> jax.Array:
          [1. 1.]]
     """
     q = _state(system, q)
-    return _array(_mass_matrix_at(system, _positions(system, q), _velocities(system, jnp.zeros_like(q))))
+    x, v = _positions(system, q), _velocities(system, jnp.zeros_like(q))
+    return _array(_mass_matrix_at(system, x, v))
 
 
 @_public
