@@ -44,6 +44,7 @@ import optax
 
 from lagrax.control import as_reference
 from lagrax.control.integrators import rk4
+from lagrax.control.rollout import _accepted  # the same acceptance test as control.rollout
 from lagrax.dynamics import (
     LagrangianSystem,
     inverse_dynamics,
@@ -451,9 +452,7 @@ def _simulate(forward, params, controller, reference, q0, qd0, *, steps, dt, sub
             return forward(params, x, u, tau)
 
         qn, qdn = jax.lax.fori_loop(0, substeps, lambda _, s: rk4(accel, *s, tau, h), (q, qd))
-        ok = jnp.all(jnp.isfinite(qn) & jnp.isfinite(qdn))
-        ok = ok & (jnp.max(jnp.abs(qn)) <= bound) & (jnp.max(jnp.abs(qdn)) <= bound)
-        bad = diverged | ~ok
+        bad = diverged | ~(_accepted(qn, bound) & _accepted(qdn, bound))
         # Freeze at the last accepted state, so one diverging model of a batch stays finite.
         qn, qdn = jnp.where(bad, q, qn), jnp.where(bad, qd, qdn)
         return (qn, qdn, cs, bad), (qn, qdn, tau)

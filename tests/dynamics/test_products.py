@@ -28,11 +28,6 @@ def _dynamics(system, q, qd, tau):
     )
 
 
-def _kinematics(system, q):
-    R, p, screws = chain_module.forward_pass(system, q)
-    return R, p, screws
-
-
 def _close(a, b, rtol):
     np.testing.assert_allclose(b, a, rtol=rtol, atol=rtol * (1 + float(jnp.max(jnp.abs(a)))))
 
@@ -40,10 +35,11 @@ def _close(a, b, rtol):
 def test_elementwise_products_equal_einsum(monkeypatch):
     system = random_chain(6, seed=6)
     q = jnp.asarray(np.random.default_rng(0).normal(size=(16, 6)))
+    kinematics = jax.vmap(chain_module.forward_pass, in_axes=(None, 0))
     results = {}
     for elementwise in (False, True):
         monkeypatch.setattr(chain_module, "ELEMENTWISE_PRODUCTS", elementwise)
-        results[elementwise] = jax.jit(jax.vmap(_kinematics, in_axes=(None, 0)))(system, q)
+        results[elementwise] = jax.jit(kinematics)(system, q)
     leaves = zip(*(jax.tree_util.tree_leaves(results[k]) for k in (False, True)), strict=True)
     for a, b in leaves:
         _close(a, b, 1e-12)
