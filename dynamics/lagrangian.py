@@ -348,24 +348,33 @@ def cholesky_solve(M, b):
     call. Larger systems use `jax.scipy.linalg.cho_solve`. M and b may also be given by their
     entries (a tuple of rows of scalars, a tuple of scalars); x is an (n,) array.
     """
-    n = len(b)
+    return _cholesky(M)(b)
+
+
+def _cholesky(M):
+    """Factor M (an (n, n) array or its entries) once; returns `solve(b) -> x`, which reuses
+    the factor for every right-hand side b (an (n,) array or a tuple of n scalars)."""
+    n = len(M)
     if n > 12:
-        return jax.scipy.linalg.cho_solve(
-            jax.scipy.linalg.cho_factor(_array(M), lower=True), _array(b)
-        )
+        factor = jax.scipy.linalg.cho_factor(_array(M), lower=True)
+        return lambda b: jax.scipy.linalg.cho_solve(factor, _array(b))
     Lf = [[None] * n for _ in range(n)]
     for j in range(n):
         d = M[j][j] - sum(Lf[j][k] ** 2 for k in range(j))
         Lf[j][j] = jnp.sqrt(d)
         for i in range(j + 1, n):
             Lf[i][j] = (M[i][j] - sum(Lf[i][k] * Lf[j][k] for k in range(j))) / Lf[j][j]
-    y = [None] * n
-    for i in range(n):  # L y = b
-        y[i] = (b[i] - sum(Lf[i][k] * y[k] for k in range(i))) / Lf[i][i]
-    x = [None] * n
-    for i in reversed(range(n)):  # L^T x = y
-        x[i] = (y[i] - sum(Lf[k][i] * x[k] for k in range(i + 1, n))) / Lf[i][i]
-    return jnp.stack(x)
+
+    def solve(b):
+        y = [None] * n
+        for i in range(n):  # L y = b
+            y[i] = (b[i] - sum(Lf[i][k] * y[k] for k in range(i))) / Lf[i][i]
+        x = [None] * n
+        for i in reversed(range(n)):  # L^T x = y
+            x[i] = (y[i] - sum(Lf[k][i] * x[k] for k in range(i + 1, n))) / Lf[i][i]
+        return jnp.stack(x)
+
+    return solve
 
 
 def _friction(system, qd):
@@ -417,11 +426,59 @@ def forward_dynamics(system, q, qd, tau) -> jax.Array:
         [0. 0.]
     """
     q, qd = _state(system, q, qd)
-    tau = _checks.vector(system, tau, "tau")
+    return _forward_dynamics(system, q, qd, _checks.vector(system, tau, "tau"))
+
+
+def _forward(system, q, qd, tau):
+    """$\\ddot q$ and the solve by M's Cholesky factor (for the derivative rule below)."""
     x, v = _positions(system, q), _velocities(system, qd)
     rhs = _minus(tau, _bias(system, x, v))
     f = _friction(system, qd)
-    return cholesky_solve(_mass_matrix_at(system, x, v), rhs if f is None else _minus(rhs, f))
+    solve = _cholesky(_mass_matrix_at(system, x, v))
+    return solve(rhs if f is None else _minus(rhs, f)), solve
+
+
+@jax.custom_jvp
+def _forward_dynamics(system, q, qd, tau):
+    return _forward(system, q, qd, tau)[0]
+
+
+@functools.partial(_forward_dynamics.defjvp, symbolic_zeros=True)
+def _forward_dynamics_jvp(primals, tangents):
+    """The derivative of the forward dynamics from that of the inverse dynamics.
+
+    $\\ddot q(s, q, \\dot q, \\tau)$ solves $\\mathrm{ID}(s, q, \\dot q, \\ddot q) = \\tau$
+    (s the system's parameters), so by the implicit function theorem
+    $d\\ddot q = M^{-1} (d\\tau - \\partial_{s, q, \\dot q} \\mathrm{ID} \\cdot (ds, dq, d\\dot q))$
+    at fixed $\\ddot q$ ($\\partial \\mathrm{ID} / \\partial \\ddot q = M$), with the primal's
+    factor of M. That is one JVP of the inverse dynamics (itself one JVP of the gradient of
+    L) instead of a JVP through M's n columns, the bias and the factorisation: the same
+    derivative (exact: the chain rule in another order) at a fraction of the work, in forward
+    mode and, transposed, in reverse mode. Only the inputs whose tangents are not symbolic
+    zeros are differentiated (`symbolic_zeros=True`), so a gradient with respect to a
+    controller's gains pushes no tangent through the system's parameters.
+    """
+    system, q, qd, tau = primals
+    qdd, solve = _forward(system, q, qd, tau)
+    leaves, tree = jax.tree_util.tree_flatten((system, q, qd))
+    dots = jax.tree_util.tree_leaves(tangents[:3], is_leaf=_is_zero)
+    live = [i for i, d in enumerate(dots) if not _is_zero(d)]
+
+    def inverse(*values):
+        args = list(leaves)
+        for i, value in zip(live, values, strict=True):
+            args[i] = value
+        return _inverse(*jax.tree_util.tree_unflatten(tree, args), qdd)
+
+    rhs = jnp.zeros_like(qdd) if _is_zero(tangents[3]) else tangents[3]
+    if live:
+        _, d_id = jax.jvp(inverse, [leaves[i] for i in live], [dots[i] for i in live])
+        rhs = rhs - d_id
+    return qdd, solve(rhs)
+
+
+def _is_zero(tangent):
+    return isinstance(tangent, jax.custom_derivatives.SymbolicZero)
 
 
 @_public
@@ -438,7 +495,10 @@ def inverse_dynamics(system, q, qd, qdd) -> jax.Array:
         [34.43 11.81]
     """
     q, qd = _state(system, q, qd)
-    qdd = _checks.vector(system, qdd, "qdd")
+    return _inverse(system, q, qd, _checks.vector(system, qdd, "qdd"))
+
+
+def _inverse(system, q, qd, qdd):
     x, v, a = _positions(system, q), _velocities(system, qd), _velocities(system, qdd)
     d_dt, dL_dq = _d_dt_momentum(system, x, v, a)
     tau = _array(_minus(d_dt, dL_dq))

@@ -20,10 +20,12 @@ from lagrax.dynamics import (
     gravity,
     inverse_dynamics,
     kinetic_energy,
+    lagrangian,
     mass_matrix,
     planar_two_link,
     potential_energy,
     random_chain,
+    with_friction,
 )
 
 TOL = 1e-9  # the issue's closed-form tolerance (float64)
@@ -253,6 +255,52 @@ def test_forward_and_reverse_mode_agree():
     chain, q, qd, tau = random_chain_state(3, 3)
     f = functools.partial(forward_dynamics, chain)
     np.testing.assert_allclose(jax.jacfwd(f)(q, qd, tau), jax.jacrev(f)(q, qd, tau), atol=1e-10)
+
+
+def _quadratic_lagrangian(q, qd, p):
+    """A 13-DoF system (beyond the unrolled Cholesky solve) with a configuration-dependent
+    mass matrix, cheap to compile: M = diag(p) + 0.1 (1 + cos q) (1 + cos q)^T."""
+    w = 1.0 + jnp.cos(q)
+    return 0.5 * jnp.sum(p * qd**2) + 0.05 * jnp.dot(w, qd) ** 2 + 9.81 * jnp.sum(jnp.sin(q))
+
+
+@pytest.mark.parametrize(
+    ("system", "order"),
+    [
+        (with_friction(planar_two_link(m1=1.3, m2=0.7), viscous=0.3, coulomb=0.2), 2),
+        (random_chain(4, seed=8, prismatic_fraction=0.5), 1),  # positions an array
+        (LagrangianSystem(_quadratic_lagrangian, 13, params=jnp.linspace(1.0, 2.0, 13)), 2),
+    ],
+    ids=["two-link-friction", "4-dof", "13-dof-lagrangian"],
+)
+def test_forward_dynamics_derivatives_equal_autodiff_through_M_h_and_the_solve(system, order):
+    # forward_dynamics differentiates by its inverse dynamics (a custom JVP rule); plain
+    # autodiff of the same computation (M, h, Cholesky) is the independent truth here, in
+    # forward and reverse mode, for every input, for some inputs alone (the others'
+    # tangents symbolic zeros), and to second order
+    n = system.n_dof
+    rng = np.random.default_rng(n)
+    q, qd, tau = (jnp.asarray(rng.normal(size=n)) for _ in range(3))
+    fd = forward_dynamics.__wrapped__
+    plain = jax.jit(lambda *args: lagrangian._forward(*args)[0])
+    argnums = (0, 1, 2, 3)
+    expected = jax.jacfwd(plain, argnums)(system, q, qd, tau)
+    for got in (jax.jacfwd(fd, argnums), jax.jacrev(fd, argnums), jax.jacrev(fd, (1, 3))):
+        got = jax.jit(got)(system, q, qd, tau)
+        want = expected if len(got) == 4 else (expected[1], expected[3])
+        for a, b in zip(jax.tree.leaves(want), jax.tree.leaves(got), strict=True):
+            np.testing.assert_allclose(b, a, rtol=1e-9, atol=1e-9)
+    if order == 2:
+
+        def second(f):
+            def cost(q, qd):
+                return jnp.sum(f(system, q, qd, tau) ** 2)
+
+            return jax.jit(jax.hessian(cost, (0, 1)))(q, qd)
+
+        leaves = zip(jax.tree.leaves(second(plain)), jax.tree.leaves(second(fd)), strict=True)
+        for a, b in leaves:
+            np.testing.assert_allclose(b, a, rtol=1e-8, atol=1e-8)
 
 
 def test_jit_equals_eager_and_vmap_equals_a_loop():
