@@ -29,9 +29,10 @@ variant runs. A measurement whose projected time (from the previous batch size) 
 
 Gradients (lagrax, `--grad-batch` rollouts, default 1024): the cost is the mean squared tracking
 error of the batch, differentiated with respect to the PID gains (kp, ki, kd: 3n numbers) in
-reverse mode (`jax.grad`) and forward mode (`jax.jacfwd`), each timed against the forward
-rollout of the same batch. Memory: the temporary buffer size XLA reports for the gradient of
-one 10,000-step rollout with and without `checkpoint` (`compiled.memory_analysis()`).
+reverse mode (`jax.grad`; also with `checkpoint=1`, every cycle rematerialised) and forward
+mode (`jax.jacfwd`), each timed against the forward rollout of the same batch. Memory: the
+temporary buffer size XLA reports for the gradient of one 10,000-step rollout with and
+without `checkpoint` (`compiled.memory_analysis()`).
 
 Usage (from the repository root):
 
@@ -44,6 +45,7 @@ Usage (from the repository root):
 """
 
 import argparse
+import functools
 import json
 import os
 import platform
@@ -242,7 +244,7 @@ def _worker_grads(spec: dict) -> None:
     chain, pid, ref, q0s = _problem(spec["model"], spec["dtype"], spec["B"])
     steps, integrator = spec["steps"], spec["integrator"]
 
-    def cost(gains):
+    def cost(gains, checkpoint=None):
         traj = control.batch_rollout(
             chain,
             pid.replace(**gains),
@@ -251,6 +253,7 @@ def _worker_grads(spec: dict) -> None:
             steps=steps,
             integrator=integrator,
             unroll=spec["unroll"],
+            checkpoint=checkpoint,
         )
         return jnp.mean(traj.error**2)
 
@@ -258,6 +261,8 @@ def _worker_grads(spec: dict) -> None:
     fns = {
         "rollout cost": jax.jit(cost),
         "grad reverse": jax.jit(jax.grad(cost)),
+        # every cycle rematerialised: only the carry is stored, the backward loop recomputes
+        "grad reverse, checkpoint=1": jax.jit(jax.grad(functools.partial(cost, checkpoint=1))),
         "grad forward": jax.jit(jax.jacfwd(cost)),
     }
     base = {k: spec[k] for k in ("model", "fusion", "dtype", "integrator", "steps", "B", "unroll")}
