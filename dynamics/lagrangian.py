@@ -21,6 +21,11 @@ lose, so the equations of motion become $M \\ddot q + h + \\tau_f = \\tau$: it e
 definitions (friction-free), as MuJoCo keeps damping out of `qfrc_bias`. A
 `LagrangianSystem` is frictionless.
 
+Derivatives of the forward dynamics (a rollout's gradient, a parameter fit) come from those
+of the inverse dynamics: $\\mathrm{ID}(q, \\dot q, \\ddot q) = \\tau$ at the solution, so
+$d\\ddot q = M^{-1} (d\\tau - d\\mathrm{ID})$ at fixed $\\ddot q$ (a custom JVP rule, exact,
+transposed for reverse mode) rather than autodiff through M, h and the Cholesky factor.
+
 Every function works for a `Chain` and a `LagrangianSystem`, takes one state (batch with
 `jax.vmap`) and is differentiable in the state and in the system's parameters. The public
 functions are jitted (compiled once per system structure and dtype), so plain calls from a
@@ -413,7 +418,8 @@ def forward_dynamics(system, q, qd, tau) -> jax.Array:
     """Forward dynamics $\\ddot q = M^{-1} (\\tau - h - \\tau_f)$ by a Cholesky solve, shape (n,).
 
     $h = C \\dot q + G$ is the `bias`; $\\tau_f$ the chain's `joint_friction` (none for a
-    `LagrangianSystem`).
+    `LagrangianSystem`). Its derivatives, in every input and the system's parameters, come
+    from one JVP of the inverse dynamics and the same factor of M (`_forward_dynamics_jvp`).
 
     Args:
         system: a `Chain` or `LagrangianSystem`.
