@@ -424,23 +424,46 @@ def _pad(tree, pad: int):
     return jax.tree_util.tree_map(pad_leaf, tree)
 
 
-@functools.partial(jax.jit, static_argnames=("cfg", "axes"))
-def _batch_rollout_jit(system, controller, reference, q0, qd0, key, *, cfg, axes):
-    fn = functools.partial(_rollout, cfg=cfg)
-    return jax.vmap(fn, in_axes=axes)(system, controller, reference, q0, qd0, key)
+def _batch_carry(controller, q0, qd0, key, *, axes, size: int) -> _Carry:
+    """The initial carry of each of the `size` rollouts: every leaf has the batch axis."""
+    init_axes = (axes[1], axes[3], axes[4], axes[5])  # controller, q0, qd0, key
+    if all(ax is None for ax in init_axes):  # only the system or the reference is batched
+        return broadcast_batch(_init_carry(controller, q0, qd0, key), size)
+    return jax.vmap(_init_carry, in_axes=init_axes)(controller, q0, qd0, key)
 
 
-@functools.partial(jax.jit, static_argnames=("axes",))
-def _batch_init(controller, q0, qd0, key, *, axes):
-    return jax.vmap(_init_carry, in_axes=axes)(controller, q0, qd0, key)
-
-
-@functools.partial(jax.jit, static_argnames=("cfg", "steps", "axes"))
-def _batch_advance(system, controller, reference, carry, k0, *, cfg, steps, axes):
+def _batch_cycles(system, controller, reference, carry, k0, *, cfg, steps, axes):
     def fn(system, controller, reference, carry):
         return _advance(system, controller, reference, carry, k0, cfg, steps)
 
-    return jax.vmap(fn, in_axes=axes)(system, controller, reference, carry)
+    return jax.vmap(fn, in_axes=(axes[0], axes[1], axes[2], 0))(
+        system, controller, reference, carry
+    )
+
+
+def _batch_trajectory(reference, carry, ys, *, cfg, axes):
+    def fn(reference, carry, ys):
+        return _trajectory(reference, carry, ys, cfg)
+
+    return jax.vmap(fn, in_axes=(axes[2], 0, 0))(reference, carry, ys)
+
+
+@functools.partial(jax.jit, static_argnames=("cfg", "axes", "size"))
+def _batch_rollout_jit(system, controller, reference, q0, qd0, key, *, cfg, axes, size):
+    # The initial carry is built with the batch axis on every leaf (not by vmap of
+    # `_rollout`): a carry leaf that starts shared and becomes batched in the loop (the
+    # divergence flag, a PID's integral) makes vmap's scan rule batch the cycle a second
+    # time, which doubled the trace time of a 6-joint rollout (benchmarks/RESULTS-rollout.md).
+    carry = _batch_carry(controller, q0, qd0, key, axes=axes, size=size)
+    carry, ys = _batch_cycles(
+        system, controller, reference, carry, 0, cfg=cfg, steps=cfg.steps, axes=axes
+    )
+    return _batch_trajectory(reference, carry, ys, cfg=cfg, axes=axes)
+
+
+_batch_init = jax.jit(_batch_carry, static_argnames=("axes", "size"))
+_batch_advance = jax.jit(_batch_cycles, static_argnames=("cfg", "steps", "axes"))
+_batch_finish = jax.jit(_batch_trajectory, static_argnames=("cfg", "axes"))
 
 
 def batch_rollout(
@@ -544,31 +567,26 @@ def batch_rollout(
     axes = tuple(0 if k in names else None for k in BATCHABLE)
     a = [args[k] for k in BATCHABLE]
 
+    size = B + pad
     if chunk is None or chunk >= cfg.steps:
-        traj = _batch_rollout_jit(*a, cfg=cfg, axes=axes)
+        traj = _batch_rollout_jit(*a, cfg=cfg, axes=axes, size=size)
         if progress is not None:
             progress(cfg.steps)
     else:
         system_, controller_, reference_, q0_, qd0_, key_ = a
-        init_axes = (axes[1], axes[3], axes[4], axes[5])
-        if any(ax is not None for ax in init_axes):
-            carry = _batch_init(controller_, q0_, qd0_, key_, axes=init_axes)
-        else:  # only the system or the reference is batched: one initial carry for all
-            carry = broadcast_batch(_init_carry(controller_, q0_, qd0_, key_), B + pad)
-        adv_axes = (axes[0], axes[1], axes[2], 0)
+        carry = _batch_init(controller_, q0_, qd0_, key_, axes=axes, size=size)
         pieces, done = [], 0
         while done < cfg.steps:
             n = min(chunk, cfg.steps - done)
             carry, ys = _batch_advance(
-                system_, controller_, reference_, carry, done, cfg=cfg, steps=n, axes=adv_axes
+                system_, controller_, reference_, carry, done, cfg=cfg, steps=n, axes=axes
             )
             pieces.append(ys)
             done += n
             if progress is not None:
                 progress(done)
         ys = jax.tree_util.tree_map(lambda *p: jnp.concatenate(p, axis=1), *pieces)
-        finish = jax.vmap(lambda r, c, y: _trajectory(r, c, y, cfg), in_axes=(axes[2], 0, 0))
-        traj = finish(reference_, carry, ys)
+        traj = _batch_finish(reference_, carry, ys, cfg=cfg, axes=axes)
     if pad:
         traj = jax.tree_util.tree_map(lambda x: x[:B], traj)
     return traj
