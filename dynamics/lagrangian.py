@@ -353,33 +353,36 @@ def cholesky_solve(M, b):
     call. Larger systems use `jax.scipy.linalg.cho_solve`. M and b may also be given by their
     entries (a tuple of rows of scalars, a tuple of scalars); x is an (n,) array.
     """
-    return _cholesky(M)(b)
+    return _substitute(_cholesky_factor(M), b)
 
 
-def _cholesky(M):
-    """Factor M (an (n, n) array or its entries) once; returns `solve(b) -> x`, which reuses
-    the factor for every right-hand side b (an (n,) array or a tuple of n scalars)."""
+def _cholesky_factor(M):
+    """M's lower Cholesky factor: for n <= 12 its entries as a tuple of rows (row i holds
+    L[i][0..i]), unrolled; beyond, the (n, n) array of `jax.scipy.linalg.cho_factor`."""
     n = len(M)
     if n > 12:
-        factor = jax.scipy.linalg.cho_factor(_array(M), lower=True)
-        return lambda b: jax.scipy.linalg.cho_solve(factor, _array(b))
+        return jax.scipy.linalg.cho_factor(_array(M), lower=True)[0]
     Lf = [[None] * n for _ in range(n)]
     for j in range(n):
         d = M[j][j] - sum(Lf[j][k] ** 2 for k in range(j))
         Lf[j][j] = jnp.sqrt(d)
         for i in range(j + 1, n):
             Lf[i][j] = (M[i][j] - sum(Lf[i][k] * Lf[j][k] for k in range(j))) / Lf[j][j]
+    return tuple(tuple(Lf[i][: i + 1]) for i in range(n))
 
-    def solve(b):
-        y = [None] * n
-        for i in range(n):  # L y = b
-            y[i] = (b[i] - sum(Lf[i][k] * y[k] for k in range(i))) / Lf[i][i]
-        x = [None] * n
-        for i in reversed(range(n)):  # L^T x = y
-            x[i] = (y[i] - sum(Lf[k][i] * x[k] for k in range(i + 1, n))) / Lf[i][i]
-        return jnp.stack(x)
 
-    return solve
+def _substitute(Lf, b):
+    """x with $L L^T x = b$ for a factor from `_cholesky_factor`; b an (n,) array or tuple."""
+    if not isinstance(Lf, tuple):
+        return jax.scipy.linalg.cho_solve((Lf, True), _array(b))
+    n = len(Lf)
+    y = [None] * n
+    for i in range(n):  # L y = b
+        y[i] = (b[i] - sum(Lf[i][k] * y[k] for k in range(i))) / Lf[i][i]
+    x = [None] * n
+    for i in reversed(range(n)):  # L^T x = y
+        x[i] = (y[i] - sum(Lf[k][i] * x[k] for k in range(i + 1, n))) / Lf[i][i]
+    return jnp.stack(x)
 
 
 def _friction(system, qd):
@@ -435,13 +438,17 @@ def forward_dynamics(system, q, qd, tau) -> jax.Array:
     return _forward_dynamics(system, q, qd, _checks.vector(system, tau, "tau"))
 
 
+@jax.jit
 def _forward(system, q, qd, tau):
-    """$\\ddot q$ and the solve by M's Cholesky factor (for the derivative rule below)."""
+    """$\\ddot q$ and M's Cholesky factor (which the derivative rule below reuses).
+
+    Jitted, so that the rule's call (once per transformation: vmap, linearize) reuses the
+    primal's trace instead of tracing the Lagrangian's derivatives anew."""
     x, v = _positions(system, q), _velocities(system, qd)
     rhs = _minus(tau, _bias(system, x, v))
     f = _friction(system, qd)
-    solve = _cholesky(_mass_matrix_at(system, x, v))
-    return solve(rhs if f is None else _minus(rhs, f)), solve
+    factor = _cholesky_factor(_mass_matrix_at(system, x, v))
+    return _substitute(factor, rhs if f is None else _minus(rhs, f)), factor
 
 
 @jax.custom_jvp
@@ -465,7 +472,7 @@ def _forward_dynamics_jvp(primals, tangents):
     controller's gains pushes no tangent through the system's parameters.
     """
     system, q, qd, tau = primals
-    qdd, solve = _forward(system, q, qd, tau)
+    qdd, factor = _forward(system, q, qd, tau)
     leaves, tree = jax.tree_util.tree_flatten((system, q, qd))
     dots = jax.tree_util.tree_leaves(tangents[:3], is_leaf=_is_zero)
     live = [i for i, d in enumerate(dots) if not _is_zero(d)]
@@ -480,7 +487,7 @@ def _forward_dynamics_jvp(primals, tangents):
     if live:
         _, d_id = jax.jvp(inverse, [leaves[i] for i in live], [dots[i] for i in live])
         rhs = rhs - d_id
-    return qdd, solve(rhs)
+    return qdd, _substitute(factor, rhs)
 
 
 def _is_zero(tangent):
