@@ -23,11 +23,12 @@ leaves and the initial state. Reverse mode through `lax.scan` stores every step'
 (`jax.checkpoint`), so memory falls from O(T) step residuals to O(T/c) carries plus O(c)
 residuals; $c \\approx \\sqrt{T}$ is the usual choice (see benchmarks/RESULTS-rollout.md for the
 measured memory of a 10,000-step gradient). `checkpoint=1` stores only the carry and recomputes
-each cycle in the backward loop: it can also be the faster gradient where a cycle is cheap and
-its many small residuals cost more to store than to recompute (the two-link arm on the CPU:
-3.6x the rollout instead of 4.75x), not where arithmetic dominates (a 6-joint arm: 3.2x
-instead of 2.75x). Forward mode (`jax.jvp`, `jax.jacfwd`) needs no checkpointing and is
-cheaper for a handful of gains.
+each cycle in the backward loop: it can also be the faster gradient where storing a cycle's
+many small residuals costs more than recomputing it (the two-link arm on the CPU: 3.7x the
+rollout instead of 4.5x; on an H100 both arms, 5.9x instead of 11.3x and 7.0x instead of
+10.3x), not where arithmetic dominates (the 6-joint arm on the CPU: 3.2x instead of 2.7x).
+Forward mode (`jax.jvp`, `jax.jacfwd`) needs no checkpointing and is cheaper for a handful of
+gains (on an H100: 1.5x for the two-link arm's 6 gains, 3.4x for the 6-joint arm's 18).
 
 Costs are separate pure functions of a `Trajectory`; compose them, e.g.
 `jax.grad(lambda g: cost(rollout(arm, pid.replace(**g), ref, q0, steps=2000)))(pid.gains)`.
