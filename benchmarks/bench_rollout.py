@@ -42,6 +42,9 @@ Usage (from the repository root):
     options: --steps --dtype float32|float64 --integrator euler|rk4 --engines lagrax,mjx
              --fusion on,off --unroll 1,8 --max-seconds --grad-batch --no-grad --no-memory
              --markdown PATH
+    forms of L's derivatives other than lagrax's choice (to re-measure that choice on
+    another backend): --scalar-sweep on|off  --velocity-components N (6 or less: arm6's
+    velocities stay an array)
 """
 
 import argparse
@@ -70,10 +73,18 @@ def _emit(record: dict) -> None:
     print("RESULT " + json.dumps(record), flush=True)
 
 
-def _setup(dtype: str):
+def _setup(spec: dict):
+    """Import JAX for a worker: its float width, and the forms L is differentiated in when
+    the command overrides lagrax's choice (`--scalar-sweep`, `--velocity-components`)."""
     import jax
 
-    jax.config.update("jax_enable_x64", dtype == "float64")
+    jax.config.update("jax_enable_x64", spec["dtype"] == "float64")
+    from lagrax.dynamics import chain, lagrangian
+
+    if spec.get("scalar_sweep") is not None:
+        chain.SCALAR_SWEEP = spec["scalar_sweep"]
+    if spec.get("velocity_components") is not None:
+        lagrangian._VELOCITY_COMPONENTS_MAX_DOF = spec["velocity_components"]
     return jax
 
 
@@ -180,7 +191,7 @@ def _worker_rollouts(spec: dict) -> None:
     """All engines for one model and one XLA_FLAGS setting, size by size. The engines' timed
     calls are interleaved (A B C A B C ...), so a load change on a shared machine hits all of
     them alike and the ratios stay meaningful."""
-    jax = _setup(spec["dtype"])
+    jax = _setup(spec)
     import numpy as np
 
     device = str(jax.devices()[0])
@@ -236,7 +247,7 @@ def _worker_rollouts(spec: dict) -> None:
 
 
 def _worker_grads(spec: dict) -> None:
-    jax = _setup(spec["dtype"])
+    jax = _setup(spec)
     import jax.numpy as jnp
 
     from lagrax import control
@@ -290,7 +301,7 @@ def _worker_grads(spec: dict) -> None:
 
 
 def _worker_memory(spec: dict) -> None:
-    jax = _setup(spec["dtype"])
+    jax = _setup(spec)
     import jax.numpy as jnp
 
     from lagrax import control
@@ -411,6 +422,16 @@ def _tables(records: list[dict], machine: dict, args) -> str:
         f"{args.steps} cycles of {DT * 1e3:g} ms, {args.integrator}, {args.dtype}; steps/s = B T / "
         "best run time; compile = first call - best run."
     )
+    forms = [
+        f"{name} = {value}"
+        for name, value in (
+            ("chain.SCALAR_SWEEP", getattr(args, "scalar_sweep", None)),
+            ("lagrangian._VELOCITY_COMPONENTS_MAX_DOF", getattr(args, "velocity_components", None)),
+        )
+        if value is not None
+    ]
+    if forms:
+        lines.append("lagrax forms overridden: " + ", ".join(forms) + ".")
     lines.append("")
     lines.append(
         "| model | B | engine | fusion | unroll | steps/s | run s | compile s "
@@ -558,6 +579,17 @@ def main(argv=None) -> int:
         "--grad-batch", type=int, help="rollouts in the gradient benchmark (default 1024)"
     )
     p.add_argument("--no-grad", action="store_true")
+    p.add_argument(
+        "--scalar-sweep",
+        choices=("auto", "on", "off"),
+        default="auto",
+        help="the chain's sweep in scalar components (chain.SCALAR_SWEEP; auto: lagrax's choice)",
+    )
+    p.add_argument(
+        "--velocity-components",
+        type=int,
+        help="largest chain whose velocities are differentiated as scalars (default: lagrax's, 8)",
+    )
     p.add_argument("--no-memory", action="store_true")
     p.add_argument(
         "--memory-steps", type=int, help="horizon of the memory measurement (default 10000)"
@@ -573,6 +605,7 @@ def main(argv=None) -> int:
     args.grad_batch = args.grad_batch or (64 if args.quick else 1024)
     args.memory_steps = args.memory_steps or (2000 if args.quick else 10000)
     args.models = [m for m in args.models.split(",") if m]
+    args.scalar_sweep = {"auto": None, "on": True, "off": False}[args.scalar_sweep]
     args.unroll = [int(u) for u in args.unroll.split(",") if u]
     engines = [e for e in args.engines.split(",") if e]
     if args.render:
@@ -599,7 +632,12 @@ def main(argv=None) -> int:
         records.extend(got)
 
     common = dict(
-        dtype=args.dtype, integrator=args.integrator, steps=args.steps, repeats=args.repeats
+        dtype=args.dtype,
+        integrator=args.integrator,
+        steps=args.steps,
+        repeats=args.repeats,
+        scalar_sweep=args.scalar_sweep,
+        velocity_components=args.velocity_components,
     )
     for model in args.models:
         model_engines = [e for e in engines if e != "lagrax-L" or model == "two_link"]
