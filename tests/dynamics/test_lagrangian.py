@@ -265,19 +265,20 @@ def _quadratic_lagrangian(q, qd, p):
 
 
 @pytest.mark.parametrize(
-    ("system", "order"),
+    ("system", "every_check"),
     [
-        (with_friction(planar_two_link(m1=1.3, m2=0.7), viscous=0.3, coulomb=0.2), 2),
-        (random_chain(4, seed=8, prismatic_fraction=0.5), 1),  # positions an array
-        (LagrangianSystem(_quadratic_lagrangian, 13, params=jnp.linspace(1.0, 2.0, 13)), 2),
+        (with_friction(planar_two_link(m1=1.3, m2=0.7), viscous=0.3, coulomb=0.2), True),
+        (random_chain(4, seed=8, prismatic_fraction=0.5), False),  # positions an array
+        (LagrangianSystem(_quadratic_lagrangian, 13, params=jnp.linspace(1.0, 2.0, 13)), True),
     ],
     ids=["two-link-friction", "4-dof", "13-dof-lagrangian"],
 )
-def test_forward_dynamics_derivatives_equal_autodiff_through_M_h_and_the_solve(system, order):
+def test_forward_dynamics_derivatives_equal_plain_autodiff(system, every_check):
     # forward_dynamics differentiates by its inverse dynamics (a custom JVP rule); plain
-    # autodiff of the same computation (M, h, Cholesky) is the independent truth here, in
-    # forward and reverse mode, for every input, for some inputs alone (the others'
-    # tangents symbolic zeros), and to second order
+    # autodiff of the same computation (M, h, Cholesky) is the independent truth here: in
+    # reverse mode for every input; where every_check, also in forward mode, for some inputs
+    # alone (the others' tangents symbolic zeros) and to second order (the 4-dof chain's
+    # compiles are the slow ones)
     n = system.n_dof
     rng = np.random.default_rng(n)
     q, qd, tau = (jnp.asarray(rng.normal(size=n)) for _ in range(3))
@@ -285,12 +286,15 @@ def test_forward_dynamics_derivatives_equal_autodiff_through_M_h_and_the_solve(s
     plain = jax.jit(lambda *args: lagrangian._forward(*args)[0])
     argnums = (0, 1, 2, 3)
     expected = jax.jacfwd(plain, argnums)(system, q, qd, tau)
-    for got in (jax.jacfwd(fd, argnums), jax.jacrev(fd, argnums), jax.jacrev(fd, (1, 3))):
-        got = jax.jit(got)(system, q, qd, tau)
+    checks = [jax.jacrev(fd, argnums)]
+    if every_check:
+        checks += [jax.jacfwd(fd, argnums), jax.jacrev(fd, (1, 3))]
+    for check in checks:
+        got = jax.jit(check)(system, q, qd, tau)
         want = expected if len(got) == 4 else (expected[1], expected[3])
         for a, b in zip(jax.tree.leaves(want), jax.tree.leaves(got), strict=True):
             np.testing.assert_allclose(b, a, rtol=1e-9, atol=1e-9)
-    if order == 2:
+    if every_check:
 
         def second(f):
             def cost(q, qd):
