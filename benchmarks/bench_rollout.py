@@ -422,16 +422,8 @@ def _tables(records: list[dict], machine: dict, args) -> str:
         f"{args.steps} cycles of {DT * 1e3:g} ms, {args.integrator}, {args.dtype}; steps/s = B T / "
         "best run time; compile = first call - best run."
     )
-    forms = [
-        f"{name} = {value}"
-        for name, value in (
-            ("chain.SCALAR_SWEEP", getattr(args, "scalar_sweep", None)),
-            ("lagrangian._VELOCITY_COMPONENTS_MAX_DOF", getattr(args, "velocity_components", None)),
-        )
-        if value is not None
-    ]
-    if forms:
-        lines.append("lagrax forms overridden: " + ", ".join(forms) + ".")
+    if machine.get("forms"):  # saved with the records, so --render shows the run's own
+        lines.append("lagrax forms overridden: " + ", ".join(machine["forms"]) + ".")
     lines.append("")
     lines.append(
         "| model | B | engine | fusion | unroll | steps/s | run s | compile s "
@@ -613,6 +605,14 @@ def main(argv=None) -> int:
         print(_tables(saved["records"], saved["machine"], args))
         return 0
     machine = _machine()
+    machine["forms"] = [
+        f"{name} = {value}"
+        for name, value in (
+            ("chain.SCALAR_SWEEP", args.scalar_sweep),
+            ("lagrangian._VELOCITY_COMPONENTS_MAX_DOF", args.velocity_components),
+        )
+        if value is not None
+    ]
     fusions = [f for f in args.fusion.split(",") if f] if machine["backend"] == "cpu" else ["n/a"]
     if "off" in fusions and not fusion_flag_supported():  # jaxlib >= 0.11 has no such flag
         print("# jaxlib >= 0.11: no --xla_cpu_use_fusion_emitters, fusion on only", file=sys.stderr)

@@ -286,12 +286,12 @@ def test_forward_dynamics_derivatives_equal_plain_autodiff(system, every_check):
     plain = jax.jit(lambda *args: lagrangian._forward(*args)[0])
     argnums = (0, 1, 2, 3)
     expected = jax.jacfwd(plain, argnums)(system, q, qd, tau)
-    checks = [jax.jacrev(fd, argnums)]
+    checks = [(jax.jacrev, argnums)]
     if every_check:
-        checks += [jax.jacfwd(fd, argnums), jax.jacrev(fd, (1, 3))]
-    for check in checks:
-        got = jax.jit(check)(system, q, qd, tau)
-        want = expected if len(got) == 4 else (expected[1], expected[3])
+        checks += [(jax.jacfwd, argnums), (jax.jacrev, (1, 3))]
+    for mode, nums in checks:
+        got = jax.jit(mode(fd, nums))(system, q, qd, tau)
+        want = [expected[i] for i in nums]
         for a, b in zip(jax.tree.leaves(want), jax.tree.leaves(got), strict=True):
             np.testing.assert_allclose(b, a, rtol=1e-9, atol=1e-9)
     if every_check:
