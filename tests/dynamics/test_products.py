@@ -52,9 +52,11 @@ def test_both_sweeps_give_the_same_dynamics_and_parameter_gradients(monkeypatch,
     q, qd, tau = (jnp.asarray(rng.normal(size=(8, n))) for _ in range(3))
 
     def loss(system):
-        # through qdd = M^-1 (tau - h): the gradients of M and h in one compile
-        fd = jax.vmap(lagrangian.forward_dynamics.__wrapped__, in_axes=(None, 0, 0, 0))
-        return jnp.sum(fd(system, q, qd, tau) ** 2)
+        # through qdd = M^-1 (tau - h): the gradients of M and h in one compile. At one state:
+        # XLA's CPU compile of the scalar sweep's gradient grows with a batch (4 joints: 5 s
+        # unbatched, 19 s over 8 states), and the batch adds nothing to check here.
+        qdd = lagrangian.forward_dynamics.__wrapped__(system, q[0], qd[0], tau[0])
+        return jnp.sum(qdd**2)
 
     results = {}
     for scalar in (False, True):
