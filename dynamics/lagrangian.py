@@ -451,9 +451,19 @@ def _forward(system, q, qd, tau):
     return _substitute(factor, rhs if f is None else _minus(rhs, f)), factor
 
 
+def _forward_in_mesh_context(system, q, qd, tau):
+    """`_forward` with the abstract mesh set explicitly to the current one (a no-op on the
+    values). JAX keys its trace cache on that context: unset where the primal is traced,
+    but set (to the same, empty, mesh) where linearize replays a loop body and calls the
+    rule. Without this the rule traced `_forward` again: arm6's reverse gradient traced in
+    7.1 s instead of 4.5."""
+    with jax.sharding.use_abstract_mesh(jax.sharding.get_abstract_mesh()):
+        return _forward(system, q, qd, tau)
+
+
 @jax.custom_jvp
 def _forward_dynamics(system, q, qd, tau):
-    return _forward(system, q, qd, tau)[0]
+    return _forward_in_mesh_context(system, q, qd, tau)[0]
 
 
 @functools.partial(_forward_dynamics.defjvp, symbolic_zeros=True)
@@ -472,7 +482,7 @@ def _forward_dynamics_jvp(primals, tangents):
     controller's gains pushes no tangent through the system's parameters.
     """
     system, q, qd, tau = primals
-    qdd, factor = _forward(system, q, qd, tau)
+    qdd, factor = _forward_in_mesh_context(system, q, qd, tau)
     leaves, tree = jax.tree_util.tree_flatten((system, q, qd))
     dots = jax.tree_util.tree_leaves(tangents[:3], is_leaf=_is_zero)
     live = [i for i, d in enumerate(dots) if not _is_zero(d)]
