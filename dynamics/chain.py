@@ -500,11 +500,12 @@ def _elementwise() -> bool:
 # Measured (benchmarks/RESULTS-rollout.md, session 4), batched PID rollouts in scalars: CPU
 # two-link 4.8-6.5x and H100 two-link 1.4x faster, at the same compile time; but the 6-joint
 # arm is 10% slower on the CPU (and with XLA's CPU fusion emitters of jaxlib 0.10 its vmapped
-# M and h alone collapse to ~0.8 ms per state), and on the H100 1.9x faster but 3x longer to
-# compile (rollout 17 s instead of 5-6 s, gradients 27-39 s): slower end to end for a
-# one-off batch, faster for long tuning runs. Default (None): scalars for chains of up to 3
+# M and h alone collapse to ~0.8 ms per state). On the H100 (session 7) scalars run the 6-joint
+# arm 2.2-3.1x faster and its forward-mode gain gradient 4.9x faster, but compile 3-4x longer
+# (rollout 22 s instead of 7 s, gradient 31 s instead of 11 s): slower end to end for a one-off
+# batch, faster after ~70 gradient steps. Default (None): scalars for chains of up to 3
 # joints; True or False forces a form (read at trace time, so set it before the first call;
-# True for the highest GPU throughput on long chains).
+# True for the highest GPU throughput on long chains and for long tuning runs there).
 SCALAR_SWEEP: bool | None = None
 
 
