@@ -307,6 +307,40 @@ def test_forward_dynamics_derivatives_equal_plain_autodiff(system, every_check):
             np.testing.assert_allclose(b, a, rtol=1e-8, atol=1e-8)
 
 
+def test_the_derivative_rule_reuses_the_primal_trace_in_a_loop():
+    # Trace cost, not values: a gradient through a scan of forward_dynamics traces the
+    # Lagrangian for the primal once and for one JVP of the inverse dynamics, no more (JAX's
+    # trace cache missed the rule's call of the primal in loops, doubling a rollout
+    # gradient's trace; lagrangian._forward_in_mesh_context)
+    def counted_system():
+        calls = []
+
+        def L(q, qd):
+            calls.append(None)
+            return 0.5 * jnp.sum(qd**2) * (2.0 + jnp.cos(q[1])) - 9.81 * jnp.sum(jnp.sin(q))
+
+        return LagrangianSystem(L, 2), calls
+
+    x = jnp.array([0.3, -0.2])
+    system, primal = counted_system()
+    jax.jit(forward_dynamics).trace(system, x, x, x)
+    system, inverse = counted_system()
+    jax.jit(inverse_dynamics).trace(system, x, x, x)
+    system, gradient = counted_system()
+
+    def cost(tau):
+        def step(state, _):
+            q, qd = state
+            qd = qd + 1e-3 * forward_dynamics(system, q, qd, tau)
+            return (q + 1e-3 * qd, qd), None
+
+        (q, _), _ = jax.lax.scan(step, (x, x), None, length=5)
+        return jnp.sum(q**2)
+
+    jax.jit(jax.grad(cost)).trace(x)
+    assert len(gradient) == len(primal) + len(inverse)
+
+
 def test_jit_equals_eager_and_vmap_equals_a_loop():
     chain = CHAINS[3]
     rng = np.random.default_rng(4)
