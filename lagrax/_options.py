@@ -6,7 +6,7 @@ command declares an option with `add(group, name, **changes)`, where `changes` a
 argparse settings in which it differs (a default and the help text that states it); parsing
 (`per_joint`, `randomize`, `system`, `reference`) and the common checks (`check`) raise
 `UsageError`, which `run` reports as one line `lagrax <command>: error: ...` with exit
-status 2. Plain Python: nothing here imports JAX until a system or reference is built.
+status 2. Plain Python: nothing here imports JAX before a command runs.
 """
 
 import argparse
@@ -66,6 +66,13 @@ _SPECS: dict[str, dict] = {
         "(default 1)",
     ),
     "precision": dict(choices=("float32", "float64"), default="float64"),
+    "sweep": dict(
+        choices=("auto", "stacked", "scalar"),
+        default="auto",
+        help="the chain's Lagrangian sweep in stacked arrays or scalar components: scalar runs "
+        "a 6-joint arm 2-3x faster on a GPU but compiles 3-4x longer (default auto: scalar "
+        "for chains of up to 3 joints)",
+    ),
     "out": dict(),
     "no-plot": dict(action="store_true"),
     "quiet": dict(action="store_true", help="no progress bar or table"),
@@ -93,9 +100,9 @@ def add_reference(group, *, default: str) -> None:
 
 
 def add_simulation(group, *, steps: int) -> None:
-    """--steps (with its default T), --dt, --substeps, --integrator, --precision."""
+    """--steps (with its default T), --dt, --substeps, --integrator, --precision, --sweep."""
     add(group, "steps", default=steps, help=f"control cycles T (default {steps})")
-    for name in ("dt", "substeps", "integrator", "precision"):
+    for name in ("dt", "substeps", "integrator", "precision", "sweep"):
         add(group, name)
 
 
@@ -370,9 +377,28 @@ def out_dir(text: str) -> pathlib.Path:
 
 
 def run(command: str, body: Callable[[argparse.Namespace], int], args) -> int:
-    """`body(args)`; a `UsageError` becomes one line on stderr and exit status 2."""
+    """`body(args)` under the chosen --sweep; a `UsageError` becomes one line on stderr and
+    exit status 2.
+
+    A forced sweep sets `chain.SCALAR_SWEEP` for the command only. The form is read at trace
+    time, so JAX's caches are cleared before (the form applies even where this process traced
+    the same shapes already: a command called from Python) and after (nothing traced under it
+    outlives the command)."""
+    import jax
+
+    from lagrax.dynamics import chain
+
+    previous = chain.SCALAR_SWEEP
+    forced = {"auto": None, "stacked": False, "scalar": True}[getattr(args, "sweep", "auto")]
+    if forced is not None:
+        jax.clear_caches()
+        chain.SCALAR_SWEEP = forced
     try:
         return body(args)
     except UsageError as e:
         print(f"lagrax {command}: error: {e}", file=sys.stderr)
         return 2
+    finally:
+        if forced is not None:
+            chain.SCALAR_SWEEP = previous
+            jax.clear_caches()

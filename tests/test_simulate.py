@@ -55,6 +55,24 @@ def test_randomised_batch(tmp_path):
     assert summary["metrics"]["rmse"]["link2"]["count"] == 5
 
 
+def test_both_sweeps_give_the_same_trajectories_and_the_default_is_restored(tmp_path):
+    # --sweep switches the chain's Lagrangian sweep (the two-link arm's default is scalar)
+    # for the run only; both forms are the same dynamics to round-off (float64)
+    from lagrax.dynamics import chain
+
+    runs = {}
+    for sweep in ("auto", "stacked"):
+        out = tmp_path / sweep
+        assert cli.main(["simulate", "--sweep", sweep, "--no-plot", "--out", str(out), *STEPS]) == 0
+        assert chain.SCALAR_SWEEP is None
+        runs[sweep] = np.load(out / "trajectories.npz")
+        config = json.loads((out / "summary.json").read_text())["config"]
+        assert config["sweep"] == sweep
+    assert np.abs(runs["auto"]["q"] - runs["stacked"]["q"]).max() > 0  # really another form
+    for key in ("q", "qd", "tau"):
+        np.testing.assert_allclose(runs["stacked"][key], runs["auto"][key], rtol=0, atol=1e-10)
+
+
 @pytest.mark.parametrize(
     ("args", "message"),
     [
