@@ -60,11 +60,3 @@ def step_pair():
         return np.asarray(q), np.asarray(qd), np.array(q_mj), np.array(qd_mj)
 
     return run
-
-
-def pytest_collection_modifyitems(items):
-    """Files with slow tests run first (each file's order kept, so module fixtures are set up
-    once): with one worker per core, a long test left to the end runs while the other core
-    idles, and that tail set the suite's time."""
-    slow_files = {item.path for item in items if item.get_closest_marker("slow")}
-    items.sort(key=lambda item: item.path not in slow_files)

@@ -130,7 +130,6 @@ def test_mdot_minus_2c_is_skew_symmetric(seed, n):
     np.testing.assert_allclose(qd @ N @ qd, 0.0, atol=1e-10)
 
 
-@pytest.mark.slow
 @SETTINGS
 @given(seeds, chain_sizes)
 def test_identities_on_random_chains(seed, n):
@@ -274,7 +273,6 @@ def _quadratic_lagrangian(q, qd, p):
     ],
     ids=["two-link-friction", "4-dof", "13-dof-lagrangian"],
 )
-@pytest.mark.slow
 def test_forward_dynamics_derivatives_equal_plain_autodiff(system, every_check):
     # forward_dynamics differentiates by its inverse dynamics (a custom JVP rule); plain
     # autodiff of the same computation (M, h, Cholesky) is the independent truth here: in
