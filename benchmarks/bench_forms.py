@@ -15,7 +15,6 @@ of 5+ bodies run 10-100x slower (bench_rollout's docstring).
 
 import argparse
 import sys
-import time
 
 import bench_rollout as br
 
@@ -23,35 +22,19 @@ FORMS = {"stacked": False, "scalar": True}
 
 
 def _best(fn, repeats: int):
-    import jax
-
-    start = time.perf_counter()
-    jax.block_until_ready(fn())
-    first = time.perf_counter() - start
-    best = float("inf")
-    for _ in range(repeats):
-        start = time.perf_counter()
-        jax.block_until_ready(fn())
-        best = min(best, time.perf_counter() - start)
+    """(best run, compile = the first call's excess over it), by bench_rollout's timing."""
+    first, best = br._time(fn, repeats)
     return best, first - best
 
 
-def _grad_fn(model: str, B: int, steps: int):
-    """The forward-mode gradient (jacfwd) of the batch's mean squared error in the gains."""
+def _grad_fns(model: str, B: int, steps: int):
+    """The rollout cost and its forward-mode gradient (jacfwd) in the gains, as no-argument
+    calls (bench_rollout's gradient problem)."""
     import jax
-    import jax.numpy as jnp
 
-    from lagrax import control
-
-    chain, pid, ref, q0s = br._problem(model, "float32", B)
-
-    def cost(gains):
-        return jnp.mean(
-            control.batch_rollout(chain, pid.replace(**gains), ref, q0s, steps=steps).error ** 2
-        )
-
+    cost, gains, _ = br._gain_cost(model, "float32", B, steps, "euler", 1)
     rollout, grad = jax.jit(cost), jax.jit(jax.jacfwd(cost))
-    return (lambda: rollout(pid.gains)), (lambda: grad(pid.gains))
+    return (lambda: rollout(gains)), (lambda: grad(gains))
 
 
 def main(argv=None) -> int:
@@ -92,7 +75,7 @@ def main(argv=None) -> int:
         for form in forms:
             chain.SCALAR_SWEEP = FORMS[form]
             jax.clear_caches()
-            rollout, grad = _grad_fn(model, args.grad_batch, args.steps)
+            rollout, grad = _grad_fns(model, args.grad_batch, args.steps)
             (r, rc), (g, gc) = _best(rollout, args.repeats), _best(grad, args.repeats)
             rollout_s = f"rollout {r * 1e3:.1f} ms (compile {rc:.1f} s)"
             grad_s = f"forward-mode gradient {g * 1e3:.1f} ms (compile {gc:.1f} s)"

@@ -246,14 +246,14 @@ def _worker_rollouts(spec: dict) -> None:
             previous[engine] = (B, run)
 
 
-def _worker_grads(spec: dict) -> None:
-    jax = _setup(spec)
+def _gain_cost(model: str, dtype: str, B: int, steps: int, integrator: str, unroll: int):
+    """`(cost, gains, n_dof)`: the batch's mean squared tracking error as a function of the
+    PID's gains (`cost(gains, checkpoint=None)`), and the gains it starts from."""
     import jax.numpy as jnp
 
     from lagrax import control
 
-    chain, pid, ref, q0s = _problem(spec["model"], spec["dtype"], spec["B"])
-    steps, integrator = spec["steps"], spec["integrator"]
+    chain, pid, ref, q0s = _problem(model, dtype, B)
 
     def cost(gains, checkpoint=None):
         traj = control.batch_rollout(
@@ -263,12 +263,19 @@ def _worker_grads(spec: dict) -> None:
             q0s,
             steps=steps,
             integrator=integrator,
-            unroll=spec["unroll"],
+            unroll=unroll,
             checkpoint=checkpoint,
         )
         return jnp.mean(traj.error**2)
 
-    gains = pid.gains
+    return cost, pid.gains, chain.n_dof
+
+
+def _worker_grads(spec: dict) -> None:
+    jax = _setup(spec)
+    cost, gains, n_dof = _gain_cost(
+        spec["model"], spec["dtype"], spec["B"], spec["steps"], spec["integrator"], spec["unroll"]
+    )
     fns = {
         "rollout cost": jax.jit(cost),
         "grad reverse": jax.jit(jax.grad(cost)),
@@ -277,7 +284,7 @@ def _worker_grads(spec: dict) -> None:
         "grad forward": jax.jit(jax.jacfwd(cost)),
     }
     base = {k: spec[k] for k in ("model", "fusion", "dtype", "integrator", "steps", "B", "unroll")}
-    base.update(engine="lagrax", device=str(jax.devices()[0]), params=3 * chain.n_dof)
+    base.update(engine="lagrax", device=str(jax.devices()[0]), params=3 * n_dof)
     firsts, best = {}, {}
     for name, fn in fns.items():
         start = time.perf_counter()

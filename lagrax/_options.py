@@ -389,7 +389,7 @@ def run(command: str, body: Callable[[argparse.Namespace], int], args) -> int:
     from lagrax.dynamics import chain
 
     previous = chain.SCALAR_SWEEP
-    forced = {"auto": None, "stacked": False, "scalar": True}[getattr(args, "sweep", "auto")]
+    forced = {"auto": None, "stacked": False, "scalar": True}[args.sweep]
     if forced is not None:
         jax.clear_caches()
         chain.SCALAR_SWEEP = forced
