@@ -768,8 +768,22 @@ def _as_model_dtype(name: str, x, shape: tuple, dtype):
     return x.astype(dtype)
 
 
+def _check_mjx_model(m) -> None:
+    """Refuse anything but an `mjx.Model`, naming the usual slip: `mjx_model(...)` returns the
+    pair `(mj_model, mjx_model)`, and its second item is the one MJX steps."""
+    if isinstance(m, _mjx.Model):
+        return
+    hint = ""
+    if isinstance(m, tuple):
+        hint = "; mjx_model(...) returns (mj_model, mjx_model): pass its second item"
+    elif isinstance(m, mujoco.MjModel):
+        hint = "; make one with mjx_model(mj_model)[1] or mujoco.mjx.put_model(mj_model)"
+    raise TypeError(f"expected an mjx.Model, got {type(m).__name__}{hint}")
+
+
 def _state_for(m, q, qd, tau):
     """MJX data at (q, qd) with qfrc_applied = tau."""
+    _check_mjx_model(m)
     d = _mjx.make_data(m)
     q, qd, tau = (
         _as_model_dtype(k, x, (m.nv,), d.qpos.dtype)
@@ -884,6 +898,7 @@ def compare_dynamics(chain, mjx_model, qs, qds, taus, *, per_state: bool = False
         >>> errs["mass_matrix_rel"] < 1e-4 and errs["bias_rel"] < 1e-4  # 1e-4: also float32
         True
     """
+    _check_mjx_model(mjx_model)
     qs, qds, taus = (jnp.asarray(x) for x in (qs, qds, taus))
     if qs.ndim != 2 or qs.shape != qds.shape or qs.shape != taus.shape:
         raise ValueError(
@@ -956,7 +971,9 @@ def mjx_rollout(
     Raises:
         ValueError: for an unknown integrator, both torques and controller, a torques array of
             the wrong shape, or inputs of higher precision than the model.
+        TypeError: if mjx_model is not an `mjx.Model` (the pair `mjx_model(...)` returns, say).
     """
+    _check_mjx_model(mjx_model)
     if integrator.lower() not in ("euler", "rk4"):
         raise ValueError(f"integrator must be 'euler' or 'rk4', got {integrator!r}")
     if not isinstance(steps, int) or steps < 1:

@@ -28,6 +28,7 @@ import numpy as np
 
 from lagrax.control import ReferenceValue
 from lagrax.dynamics import Chain, LagrangianSystem, inverse_dynamics, mjx_rollout
+from lagrax.dynamics.mjx import _check_mjx_model
 
 __all__ = [
     "Dataset",
@@ -363,7 +364,9 @@ def from_mjx(
 
     Raises:
         ValueError: if the excitation's n differs from the model's, or the rollout diverged.
+        TypeError: if mjx_model is not an `mjx.Model`.
     """
+    _check_mjx_model(mjx_model)
     n = mjx_model.nv
     if excitation.n_dof != n:
         raise ValueError(f"excitation has {excitation.n_dof} joints but the model has {n}")

@@ -808,8 +808,16 @@ def test_controller_rollout_matches_reference():
 
 
 def test_rollout_refuses_bad_arguments():
-    _, mx = mjx_model(planar_two_link())
+    pair = mjx_model(planar_two_link())
+    mj, mx = pair
     zeros = jnp.zeros(2)
+    # The pair mjx_model returns, or the MuJoCo model, instead of the MJX one: named, at once.
+    with pytest.raises(TypeError, match=r"got tuple; mjx_model\(...\) returns .*second item"):
+        mjx_rollout(pair, zeros, zeros, dt=1e-3, steps=5)
+    with pytest.raises(TypeError, match="got MjModel; make one with mjx_model"):
+        mjx_dynamics(mj, zeros, zeros, zeros)
+    with pytest.raises(TypeError, match="got tuple"):
+        compare_dynamics(planar_two_link(), pair, zeros[None], zeros[None], zeros[None])
     with pytest.raises(ValueError, match="'euler' or 'rk4'"):
         mjx_rollout(mx, zeros, zeros, dt=1e-3, steps=5, integrator="midpoint")
     with pytest.raises(ValueError, match="not both"):

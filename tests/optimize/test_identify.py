@@ -158,6 +158,8 @@ def test_least_squares_mjx_noise_free(arm, pi_true):
     ex = exciting_trajectory(3, seed=3, frequency=0.5)
     ds, out = from_mjx(m, ex, duration=1.0, dt=1e-3, kp=50.0, kd=5.0)
     assert ds.n_samples == 1000 and bool(out.finite)
+    with pytest.raises(TypeError, match="expected an mjx.Model, got tuple"):
+        from_mjx(mjx_model(arm), ex, duration=1.0)
     ls = least_squares(arm, ds)
     assert ls.identifiability.rank == 9
     assert _base_error(ls, pi_true) < 1e-6
