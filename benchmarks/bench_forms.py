@@ -69,7 +69,7 @@ def main(argv=None) -> int:
                 rate = args.batch * args.steps / run / 1e6
                 label = engine if form is None else f"{engine} {form}"
                 timing = f"run {run:.4f} s, compile {compile_s:.1f} s"
-                print(f"{model} unroll {unroll} {label}: {rate:.1f}M steps/s, {timing}", flush=True)
+                print(f"{model} unroll {unroll} {label}: {rate:.3g}M steps/s, {timing}", flush=True)
         if args.no_grad:
             continue
         for form in forms:

@@ -497,15 +497,17 @@ def _elementwise() -> bool:
 
 
 # The Lagrangian's sweep in scalar components (`_Scalars`) or stacked arrays (`_Stacked`).
-# Measured (benchmarks/RESULTS-rollout.md, session 4), batched PID rollouts in scalars: CPU
-# two-link 4.8-6.5x and H100 two-link 1.4x faster, at the same compile time; but the 6-joint
-# arm is 10% slower on the CPU (and with XLA's CPU fusion emitters of jaxlib 0.10 its vmapped
-# M and h alone collapse to ~0.8 ms per state). On the H100 (session 7) scalars run the 6-joint
-# arm 2.2-3.1x faster and its forward-mode gain gradient 4.9x faster, but compile 3-4x longer
-# (rollout 22 s instead of 7 s, gradient 31 s instead of 11 s): slower end to end for a one-off
-# batch, faster after ~70 gradient steps. Default (None): scalars for chains of up to 3
-# joints; True or False forces a form (read at trace time, so set it before the first call;
-# True for the highest GPU throughput on long chains and for long tuning runs there).
+# Measured (benchmarks/RESULTS-rollout.md), batched PID rollouts in scalars: CPU two-link
+# 4.8-6.5x and H100 two-link 1.4x faster, at the same compile time (session 4). The 6-joint
+# arm, on the CPU (session 8, fusion off): rollouts 1.1-1.5x (B = 1024) to 4.5x (B = 1)
+# faster but compiled in 12-16 s instead of 8.5-10 s; its reverse-mode gain gradient 1.3x
+# slower and compiled in 57 s instead of 22 s (and with XLA's CPU fusion emitters of jaxlib
+# 0.10 its vmapped M and h alone collapse to ~0.8 ms per state). On the H100 (session 7):
+# rollouts 2.2-3.1x and the forward-mode gain gradient 4.9x faster, but compiled 3-4x longer
+# (rollout 22 s instead of 7 s, gradient 31 s instead of 11 s): slower end to end for a
+# one-off batch, faster after ~70 gradient steps. Default (None): scalars for chains of up
+# to 3 joints; True or False forces a form (read at trace time, so set it before the first
+# call; True for long simulations on either backend and for long GPU tuning runs).
 SCALAR_SWEEP: bool | None = None
 
 

@@ -69,9 +69,10 @@ _SPECS: dict[str, dict] = {
     "sweep": dict(
         choices=("auto", "stacked", "scalar"),
         default="auto",
-        help="the chain's Lagrangian sweep in stacked arrays or scalar components: scalar runs "
-        "a 6-joint arm 2-3x faster on a GPU but compiles 3-4x longer (default auto: scalar "
-        "for chains of up to 3 joints)",
+        help="the chain's Lagrangian sweep in stacked arrays or scalar components: scalar "
+        "simulates a 6-joint arm 1.1-4.5x faster on a CPU and 2-3x faster on a GPU, but "
+        "compiles 1.5x (CPU) to 3x (GPU) longer, and its CPU gradients are slower (default "
+        "auto: scalar for chains of up to 3 joints)",
     ),
     "out": dict(),
     "no-plot": dict(action="store_true"),
