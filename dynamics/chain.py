@@ -814,34 +814,60 @@ def lagrangian(chain: Chain, q, qd) -> jax.Array:
     scalar components. qd may also be a tuple of n scalars, and so may q in scalar components
     (the forms `lagrax.dynamics.lagrangian` differentiates in: `_velocities`, `_positions`).
     """
+    return sweep(chain)(q, qd)
+
+
+def sweep(chain: Chain):
+    """`lagrangian` as a function `L(q, qd)` of the state alone, with the chain's constants
+    (`joint_frames`, the masses and gravity, in the sweep's representation) formed once, here.
+
+    The derivatives of `lagrax.dynamics.lagrangian` trace L many times (each column of M, the
+    bias); with the constants formed outside those traces, none of them recomputes the joint
+    frames or slices their entries again (arm6 forward dynamics: about a quarter fewer traced
+    operations). They close over the constants, so derivatives in the chain's parameters pass
+    through them as through any other value.
+    """
     V = _Scalars if _scalar_sweep(chain) else _Stacked
     frames = joint_frames(chain)
-    cos, sin = V.cos_sin(q)
-    w = v = V.zero()  # the base is at rest
-    gamma, height = V.vector(chain.gravity), 0.0
-    K = P = 0.0
-    for i, joint_type in enumerate(chain.joint_types):
-        R, p = V.matrix(frames.rotation[i]), V.vector(frames.offset[i])
-        if joint_type == REVOLUTE:
-            R = V.turned(R, cos[i], sin[i])
-        else:
-            p = V.add(p, V.scaled_column(R, 2, q[i]))
-        # R now takes frame i's axes to frame i-1's: V.mtv(R, x) is x in frame i's axes
-        height = _sum(height, V.dot(gamma, p))
-        gamma = V.mtv(R, gamma)
-        v = V.mtv(R, V.add(v, V.cross(w, p)))
-        w = V.mtv(R, w)
-        if joint_type == REVOLUTE:
-            w = V.plus_z(w, qd[i])
-        else:
-            v = V.plus_z(v, qd[i])
-        com = V.vector(frames.com[i])
-        v_com = V.add(v, V.cross(w, com))
-        m = chain.mass[i]
-        w_inertia = V.dot(w, V.mv(V.matrix(frames.inertia[i]), w))
-        K = K + 0.5 * (m * V.dot(v_com, v_com) + w_inertia)
-        P = P - m * _sum(height, V.dot(gamma, com))
-    return K - P
+    links = [
+        (
+            joint_type,
+            V.matrix(frames.rotation[i]),
+            V.vector(frames.offset[i]),
+            V.vector(frames.com[i]),
+            V.matrix(frames.inertia[i]),
+            chain.mass[i],
+        )
+        for i, joint_type in enumerate(chain.joint_types)
+    ]
+    gravity = V.vector(chain.gravity)
+
+    def L(q, qd):
+        cos, sin = V.cos_sin(q)
+        w = v = V.zero()  # the base is at rest
+        gamma, height = gravity, 0.0
+        K = P = 0.0
+        for i, (joint_type, R, p, com, inertia, m) in enumerate(links):
+            if joint_type == REVOLUTE:
+                R = V.turned(R, cos[i], sin[i])
+            else:
+                p = V.add(p, V.scaled_column(R, 2, q[i]))
+            # R now takes frame i's axes to frame i-1's: V.mtv(R, x) is x in frame i's axes
+            height = _sum(height, V.dot(gamma, p))
+            gamma = V.mtv(R, gamma)
+            v = V.mtv(R, V.add(v, V.cross(w, p)))
+            w = V.mtv(R, w)
+            if joint_type == REVOLUTE:
+                w = V.plus_z(w, qd[i])
+            else:
+                v = V.plus_z(v, qd[i])
+            v_com = V.add(v, V.cross(w, com))
+            w_inertia = V.dot(w, V.mv(inertia, w))
+            K = K + 0.5 * (m * V.dot(v_com, v_com) + w_inertia)
+            P = P - m * _sum(height, V.dot(gamma, com))
+        return K - P
+
+    return L
 
 
 def _check_chain(chain) -> None:

@@ -119,7 +119,8 @@ def _state(system, q, qd=None):
 
 def _lagrangian_function(system):
     """The system's $L(q, \\dot q)$ for one state: a chain's joint-frame sweep
-    (`lagrax.dynamics.chain.lagrangian`) or the user's function, checked to return a scalar.
+    (`lagrax.dynamics.chain.sweep`, its constants formed once per call of this function, outside
+    the derivatives that trace L) or the user's function, checked to return a scalar.
 
     The derivative calls below need only L: M is the forward-mode Jacobian of
     $\\partial L / \\partial \\dot q$ in $\\dot q$ (exact, K being quadratic in $\\dot q$; no
@@ -127,7 +128,7 @@ def _lagrangian_function(system):
     one JVP of $\\nabla L$, whose primal output is the $\\partial L / \\partial q$ they also need.
     """
     if isinstance(system, chain.Chain):
-        return functools.partial(chain.lagrangian, system)
+        return chain.sweep(system)
 
     def user_lagrangian(q, qd):
         L = system(q, qd)
