@@ -823,7 +823,7 @@ def sweep(chain: Chain):
 
     The derivatives of `lagrax.dynamics.lagrangian` trace L many times (each column of M, the
     bias); with the constants formed outside those traces, none of them recomputes the joint
-    frames or slices their entries again (arm6 forward dynamics: about a quarter fewer traced
+    frames or slices their entries again (arm6 forward dynamics: about a fifth fewer traced
     operations). They close over the constants, so derivatives in the chain's parameters pass
     through them as through any other value.
     """

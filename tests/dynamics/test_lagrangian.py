@@ -341,6 +341,27 @@ def test_the_derivative_rule_reuses_the_primal_trace_in_a_loop():
     assert len(gradient) == len(primal) + len(inverse)
 
 
+def test_the_chain_constants_are_formed_once_per_derivative_call(monkeypatch):
+    # Trace cost, not values: forward dynamics traces a chain's L once per column of M and
+    # once for the bias, but forms the chain's constants (joint frames and their entries) only
+    # where `_lagrangian_function` is called, once for M and once for the bias (chain.sweep);
+    # forming them inside L made every one of those traces repeat them
+    from lagrax.dynamics import chain as chain_module
+
+    calls = []
+    joint_frames = chain_module.joint_frames
+
+    def counted(chain):
+        calls.append(None)
+        return joint_frames(chain)
+
+    monkeypatch.setattr(chain_module, "joint_frames", counted)
+    system = random_chain(4, seed=1)
+    x = jnp.linspace(0.1, 0.4, 4)
+    jax.make_jaxpr(lagrangian._forward.__wrapped__)(system, x, x, x)
+    assert len(calls) == 2
+
+
 def test_jit_equals_eager_and_vmap_equals_a_loop():
     chain = CHAINS[3]
     rng = np.random.default_rng(4)
