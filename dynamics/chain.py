@@ -499,15 +499,15 @@ def _elementwise() -> bool:
 # The Lagrangian's sweep in scalar components (`_Scalars`) or stacked arrays (`_Stacked`).
 # Measured (benchmarks/RESULTS-rollout.md), batched PID rollouts in scalars: CPU two-link
 # 4.8-6.5x and H100 two-link 1.4x faster, at the same compile time (session 4). The 6-joint
-# arm, on the CPU (session 8, fusion off): rollouts 1.1-1.5x (B = 1024) to 4.5x (B = 1)
-# faster but compiled in 12-16 s instead of 8.5-10 s; its reverse-mode gain gradient 1.3x
-# slower and compiled in 57 s instead of 22 s (and with XLA's CPU fusion emitters of jaxlib
-# 0.10 its vmapped M and h alone collapse to ~0.8 ms per state). On the H100 (session 7):
-# rollouts 2.2-3.1x and the forward-mode gain gradient 4.9x faster, but compiled 3-4x longer
-# (rollout 22 s instead of 7 s, gradient 31 s instead of 11 s): slower end to end for a
-# one-off batch, faster after ~70 gradient steps. Default (None): scalars for chains of up
-# to 3 joints; True or False forces a form (read at trace time, so set it before the first
-# call; True for long simulations on either backend and for long GPU tuning runs).
+# arm in scalars (session 9, with `_cos_sin`): on the CPU (fusion off) rollouts 2-3x faster
+# at B = 256 to 1024 and the reverse-mode gain gradient 2.3x faster, but they compile in
+# 8.7 s instead of 6.5 s and 25 s instead of 17 s; on the H200 (B = 16384) rollouts 5.8x
+# faster (476M steps/s, 8.4x MJX; 585M and 10.1x at unroll 4), compiled in 22 s instead of
+# 9 s (80 s at unroll 4). Elsewhere the longer compiles also add up: with scalars for
+# 4-6 joints the test suite ran 10:54 instead of 8:40-9:30 (session 8), the notebooks that use the
+# 6-joint arm 20-40 s longer each. Default (None): scalars for chains of up to 3 joints;
+# True or False forces a form (read at trace time, so set it before the first call; True
+# for long simulations and tuning runs of longer chains).
 SCALAR_SWEEP: bool | None = None
 
 
@@ -728,6 +728,42 @@ def _diff(a, b):
     return -b if _is_zero(a) else a - b
 
 
+@functools.partial(jax.custom_jvp, nondiff_argnums=(1,))
+def _cos_sin(q, once: bool):
+    """cos q and sin q, for the scalar sweep: its only transcendentals, each computed once per
+    state (with `once`, also stored once: `_computed_once`).
+
+    The derivative is formed from these same two values ($d \\cos q = -\\sin q \\, dq$), not
+    from a new sine and cosine of q in each JVP, as `jnp.cos`'s rule does. XLA's fusion copies
+    an elementwise producer into the loop of each of its consumers, so arm6's scalar rollout
+    computed 171 sines and 171 cosines per state and step for its 6 joints (CPU). Measured
+    (`benchmarks/RESULTS-rollout.md`, session 9), arm6 in scalars: CPU (B = 1024) 2-2.5x
+    faster with both (0.5-0.8M -> 1.2-1.8M steps/s; the rule alone 1.3-1.7x), reverse-mode
+    gain gradient 3.4x; H200 (B = 16384) 1.5x with the rule, 2.4x with both. The two-link arm
+    gains 16% on the CPU with both, and on the H200 the rule leaves it unchanged while storing
+    costs 34%: `once` is set on the CPU and for chains of more than 3 joints."""
+    c, s = jnp.cos(q), jnp.sin(q)
+    return _computed_once(c, s) if once else (c, s)
+
+
+@_cos_sin.defjvp
+def _cos_sin_jvp(once, primals, tangents):
+    (q,), (dq,) = primals, tangents
+    c, s = _cos_sin(q, once)
+    return (c, s), (-s * dq, c * dq)
+
+
+def _computed_once(*xs):
+    """xs unchanged, read back from one product with the identity (at full precision: no
+    TF32 on a GPU). XLA does not fuse a dot into its consumers, so its operands are computed
+    once, stored, and read by every consumer instead of being recomputed in each consumer's
+    loop. Exact up to the sign of a zero: each entry is $x \\cdot 1$ plus zeros (here xs are
+    cos and sin of one q, finite together or NaN together)."""
+    x = jnp.stack(xs, axis=-1)
+    y = jnp.matmul(x, jnp.eye(len(xs), dtype=x.dtype), precision=jax.lax.Precision.HIGHEST)
+    return tuple(y[..., k] for k in range(len(xs)))
+
+
 class _Scalars:
     """3-vectors as tuples of 3 scalars and 3x3 matrices as row tuples: every operation is
     elementwise over the batch, with no stacking, slicing or reduction, so XLA fuses a whole
@@ -746,8 +782,9 @@ class _Scalars:
     def cos_sin(q):
         """cos and sin of each joint position; q is an (n,) array or a tuple of n scalars (the
         form of `lagrangian._positions`)."""
-        n = len(q)
-        return [jnp.cos(q[i]) for i in range(n)], [jnp.sin(q[i]) for i in range(n)]
+        once = jax.default_backend() == "cpu" or len(q) > 3
+        pairs = [_cos_sin(q[i], once) for i in range(len(q))]
+        return [c for c, _ in pairs], [s for _, s in pairs]
 
     @staticmethod
     def zero():

@@ -70,9 +70,9 @@ _SPECS: dict[str, dict] = {
         choices=("auto", "stacked", "scalar"),
         default="auto",
         help="the chain's Lagrangian sweep in stacked arrays or scalar components: scalar "
-        "simulates a 6-joint arm 1.1-4.5x faster on a CPU and 2-3x faster on a GPU, but "
-        "compiles 1.5x (CPU) to 3x (GPU) longer, and its CPU gradients are slower (default "
-        "auto: scalar for chains of up to 3 joints)",
+        "simulates a 6-joint arm 2-3x faster on a CPU and 6x faster on a GPU (its CPU "
+        "gradients 2.3x), but compiles 1.3-1.5x (CPU) to 2.5x (GPU) longer (default auto: "
+        "scalar for chains of up to 3 joints)",
     ),
     "out": dict(),
     "no-plot": dict(action="store_true"),

@@ -128,3 +128,34 @@ def test_a_chain_that_starts_with_a_slide_matches_mujoco_in_both_sweeps(monkeypa
     d.qvel[:] = 0.0
     mujoco.mj_forward(m, d)
     np.testing.assert_allclose(ours[1], d.qfrc_bias, rtol=0, atol=1e-12)  # G
+
+
+@pytest.mark.parametrize("once", [False, True])
+def test_the_sweeps_cos_sin_and_its_derivatives_equal_jnp(once):
+    q = jnp.linspace(-4.0, 4.0, 9)
+
+    def ours(k):
+        return lambda x: chain_module._cos_sin(x, once)[k]
+
+    for k, ref in enumerate((jnp.cos, jnp.sin)):
+        np.testing.assert_array_equal(jax.vmap(ours(k))(q), ref(q))
+        for order in range(1, 4):  # M and h take up to third derivatives of L's parts
+            d_ours, d_ref = ours(k), ref
+            for _ in range(order):
+                d_ours, d_ref = jax.grad(d_ours), jax.grad(d_ref)
+            np.testing.assert_allclose(jax.vmap(d_ours)(q), jax.vmap(d_ref)(q), rtol=0, atol=1e-15)
+        _, tangent = jax.jvp(jax.vmap(ours(k)), (q,), (2.0 * q,))
+        np.testing.assert_allclose(tangent, jax.vmap(jax.grad(ref))(q) * 2.0 * q, atol=1e-15)
+
+
+def test_a_batched_scalar_sweep_computes_each_sine_and_cosine_once(monkeypatch):
+    # XLA's CPU fusion copies an elementwise producer into every consumer's loop: before
+    # `_cos_sin`, this 4-joint chain's vmapped forward dynamics compiled to 48 cosines
+    # (arm6's rollout: 171 per step for 6 joints)
+    monkeypatch.setattr(chain_module, "SCALAR_SWEEP", True)
+    system = random_chain(4, seed=5)
+    x = jnp.zeros((64, 4))
+    fd = jax.jit(jax.vmap(lagrangian.forward_dynamics.__wrapped__, in_axes=(None, 0, 0, 0)))
+    hlo = fd.lower(system, x, x, x).compile().as_text()
+    revolute = sum(t == chain_module.REVOLUTE for t in system.joint_types)
+    assert hlo.count(" cosine(") == hlo.count(" sine(") == revolute
