@@ -737,8 +737,8 @@ def _cos_sin(q, once: bool):
     from a new sine and cosine of q in each JVP, as `jnp.cos`'s rule does. XLA's fusion copies
     an elementwise producer into the loop of each of its consumers, so arm6's scalar rollout
     computed 171 sines and 171 cosines per state and step for its 6 joints (CPU). Measured
-    (`benchmarks/RESULTS-rollout.md`, session 9), arm6 in scalars: CPU (B = 1024) 2-2.5x
-    faster with both (0.5-0.8M -> 1.2-1.8M steps/s; the rule alone 1.3-1.7x), reverse-mode
+    (`benchmarks/RESULTS-rollout.md`, session 9), arm6 in scalars: CPU (B = 1024) 1.9-2.3x
+    faster with both (0.67-0.80M -> 1.25-1.84M steps/s; the rule alone 1.3-1.4x), reverse-mode
     gain gradient 3.4x; H200 (B = 16384) 1.5x with the rule, 2.4x with both. The two-link arm
     gains 16% on the CPU with both, and on the H200 the rule leaves it unchanged while storing
     costs 34%: `once` is set on the CPU and for chains of more than 3 joints."""
@@ -766,9 +766,10 @@ def _computed_once(*xs):
 
 class _Scalars:
     """3-vectors as tuples of 3 scalars and 3x3 matrices as row tuples: every operation is
-    elementwise over the batch, with no stacking, slicing or reduction, so XLA fuses a whole
-    sweep and its derivatives into a few loops (the form for short chains). Components known
-    to be zero at trace time are Python 0.0 and cost nothing."""
+    elementwise over the batch, with no stacking, slicing or reduction (but for the sines and
+    cosines `_cos_sin` stores), so XLA fuses a whole sweep and its derivatives into a few
+    loops (the form for short chains). Components known to be zero at trace time are Python
+    0.0 and cost nothing."""
 
     @staticmethod
     def vector(x):
