@@ -503,11 +503,11 @@ def _elementwise() -> bool:
 # at B = 256 to 1024 and the reverse-mode gain gradient 2.3x faster, but they compile in
 # 8.7 s instead of 6.5 s and 25 s instead of 17 s; on the H200 (B = 16384) rollouts 5.8x
 # faster (476M steps/s, 8.4x MJX; 585M and 10.1x at unroll 4), compiled in 22 s instead of
-# 9 s (80 s at unroll 4). Elsewhere the longer compiles also add up: with scalars for
-# 4-6 joints the test suite ran 10:54 instead of 8:40-9:30 (session 8), the notebooks that use the
-# 6-joint arm 20-40 s longer each. Default (None): scalars for chains of up to 3 joints;
-# True or False forces a form (read at trace time, so set it before the first call; True
-# for long simulations and tuning runs of longer chains).
+# 9 s (80 s at unroll 4). Elsewhere the longer compiles add up: with scalars for 4-6 joints
+# the test suite ran 10:54 instead of 8:40-9:30 (session 8), and each notebook that uses the
+# 6-joint arm 20-40 s longer. Default (None): scalars for chains of up to 3 joints; True or
+# False forces a form (read at trace time, so set it before the first call; True for long
+# simulations and tuning runs of longer chains).
 SCALAR_SWEEP: bool | None = None
 
 
