@@ -13,12 +13,15 @@ loop: the lecture's PID (`lagrax.control.make_pid`, gains from diag M(q0)) track
 - MJX: `jax.vmap` of `lagrax.dynamics.mjx.mjx_rollout` (a `lax.scan` of `mjx.step` with the
   same PID object as controller, torques through `qfrc_applied`).
 
-Both store the whole trajectory. `--unroll` sets `lax.scan`'s unroll factor (control cycles
-per compiled loop iteration) for every engine alike: on a GPU each loop iteration costs
-launches and a host round trip for the loop condition. Reported: compile time (first call
-minus a timed call), run time (best of the timed calls), steps per second = B T / run time,
-and the ratio lagrax / MJX. Before timing, the engines' final states at B = 1 are compared
-(they must agree to 1e-4 in float32, 1e-8 in float64).
+lagrax returns its whole `Trajectory` (t, q, qd, tau, the reference samples, masked after a
+divergence); MJX's jitted batch returns q and the divergence flag only, so XLA drops the rest
+of its trajectory. That favours MJX (on the CPU the whole `Trajectory` costs two-link 1.3x
+against q alone: RESULTS-rollout.md, "Session 10"). `--unroll` sets `lax.scan`'s unroll
+factor (control cycles per compiled loop iteration) for every engine alike: on a GPU each
+loop iteration costs launches and a host round trip for the loop condition. Reported: compile
+time (first call minus a timed call), run time (best of the timed calls), steps per second =
+B T / run time, and the ratio lagrax / MJX. Before timing, the engines' final states at B = 1
+are compared (they must agree to 1e-4 in float32, 1e-8 in float64).
 
 XLA_FLAGS: on CPU, MJX on chains of 5+ bodies is 10-100x slower with XLA's fusion emitters
 (jax >= 0.7; jax issue 33761, mujoco issue 2957). Every engine runs twice, in separate worker

@@ -498,16 +498,16 @@ def _elementwise() -> bool:
 
 # The Lagrangian's sweep in scalar components (`_Scalars`) or stacked arrays (`_Stacked`).
 # Measured (benchmarks/RESULTS-rollout.md), batched PID rollouts in scalars: CPU two-link
-# 4.8-6.5x and H100 two-link 1.4x faster, at the same compile time (session 4). The 6-joint
-# arm in scalars (session 9, with `_cos_sin`): on the CPU (fusion off) rollouts 2-3x faster
-# at B = 256 to 1024 and the reverse-mode gain gradient 2.3x faster, but they compile in
-# 8.7 s instead of 6.5 s and 25 s instead of 17 s; on the H200 (B = 16384) rollouts 5.8x
-# faster (476M steps/s, 8.4x MJX; 585M and 10.1x at unroll 4), compiled in 22 s instead of
-# 9 s (80 s at unroll 4). Elsewhere the longer compiles add up: with scalars for 4-6 joints
-# the test suite ran 10:54 instead of 8:40-9:30 (session 8), and each notebook that uses the
-# 6-joint arm 20-40 s longer. Default (None): scalars for chains of up to 3 joints; True or
-# False forces a form (read at trace time, so set it before the first call; True for long
-# simulations and tuning runs of longer chains).
+# 4.8-6.5x and H100 two-link 1.4x faster, at the same compile time (session 4). The 6-joint arm
+# in scalars (session 9, with `_cos_sin`): on the CPU (fusion off) rollouts 2-3x faster at B =
+# 256 to 1024 and the reverse-mode gain gradient 2.3x faster, but they compile in 8.7 s instead
+# of 6.5 s and 25 s instead of 17 s; on the H100 (session 10, B = 16384, `batch_rollout`)
+# rollouts 2.5x faster (199M steps/s, 3.6x MJX), compiled in 17 s instead of 9 s, and the
+# forward-mode gain gradient 1.5x the rollout (H200). Elsewhere the longer compiles add up: with
+# scalars for 4-6 joints the test suite ran 10:54 instead of 8:40-9:30 (session 8), and each
+# notebook that uses the 6-joint arm 20-40 s longer. Default (None): scalars for chains of up to
+# 3 joints; True or False forces a form (read at trace time, so set it before the first call;
+# True for long simulations and tuning runs of longer chains).
 SCALAR_SWEEP: bool | None = None
 
 
@@ -737,11 +737,12 @@ def _cos_sin(q, once: bool):
     from a new sine and cosine of q in each JVP, as `jnp.cos`'s rule does. XLA's fusion copies
     an elementwise producer into the loop of each of its consumers, so arm6's scalar rollout
     computed 171 sines and 171 cosines per state and step for its 6 joints (CPU). Measured
-    (`benchmarks/RESULTS-rollout.md`, session 9), arm6 in scalars: CPU (B = 1024) 1.9-2.3x
-    faster with both (0.67-0.80M -> 1.25-1.84M steps/s; the rule alone 1.3-1.4x), reverse-mode
-    gain gradient 3.4x; H200 (B = 16384) 1.5x with the rule, 2.4x with both. The two-link arm
-    gains 16% on the CPU with both, and on the H200 the rule leaves it unchanged while storing
-    costs 34%: `once` is set on the CPU and for chains of more than 3 joints."""
+    (`benchmarks/RESULTS-rollout.md`, sessions 9 and 10), arm6 in scalars: CPU (B = 1024)
+    1.9-2.3x faster with both (0.67-0.80M -> 1.25-1.84M steps/s; the rule alone 1.3-1.4x),
+    reverse-mode gain gradient 3.4x; H100 (B = 16384, `batch_rollout`) 186M steps/s with the
+    rule alone, 202M with both. The two-link arm gains 16% on the CPU with both; on a GPU
+    storing its pair gained nothing (H100: 1.14G steps/s against 1.16G with the rule alone),
+    so `once` is set on the CPU and for chains of more than 3 joints."""
     c, s = jnp.cos(q), jnp.sin(q)
     return _computed_once(c, s) if once else (c, s)
 
@@ -754,11 +755,17 @@ def _cos_sin_jvp(once, primals, tangents):
 
 
 def _computed_once(*xs):
-    """xs unchanged, read back from one product with the identity (at full precision: no
-    TF32 on a GPU). XLA does not fuse a dot into its consumers, so its operands are computed
-    once, stored, and read by every consumer instead of being recomputed in each consumer's
-    loop. Exact up to the sign of a zero: each entry is $x \\cdot 1$ plus zeros (here xs are
-    cos and sin of one q, finite together or NaN together)."""
+    """xs unchanged, but computed once and stored, so that every consumer reads them instead
+    of recomputing them in its own loop (XLA's fusion copies an elementwise producer into
+    each consumer). On the CPU through one product with the identity, which XLA does not fuse
+    into its consumers (its pipeline removes `lax.optimization_barrier` before fusion); exact
+    at full precision up to the sign of a zero: each entry is $x \\cdot 1$ plus zeros (here xs
+    are cos and sin of one q, finite together or NaN together). Elsewhere through
+    `lax.optimization_barrier`: the GPU compiler strength-reduces so small a product into
+    multiply-adds and fuses them again (H100, arm6 in scalars, B = 16384: the product left
+    the rollout at 352M steps/s, like storing nothing, 346M; the barrier 534M, session 10)."""
+    if jax.default_backend() != "cpu":
+        return tuple(jax.lax.optimization_barrier(xs))
     x = jnp.stack(xs, axis=-1)
     y = jnp.matmul(x, jnp.eye(len(xs), dtype=x.dtype), precision=jax.lax.Precision.HIGHEST)
     return tuple(y[..., k] for k in range(len(xs)))

@@ -70,8 +70,8 @@ _SPECS: dict[str, dict] = {
         choices=("auto", "stacked", "scalar"),
         default="auto",
         help="the chain's Lagrangian sweep in stacked arrays or scalar components: scalar "
-        "simulates a 6-joint arm 2-3x faster on a CPU and 6x faster on a GPU (its CPU "
-        "gradients 2.3x), but compiles 1.3-1.5x (CPU) to 2.5x (GPU) longer (default auto: "
+        "simulates a 6-joint arm 2-3x faster on a CPU and 2.5x faster on a GPU (its CPU "
+        "gradients 2.3x), but compiles 1.3-1.5x (CPU) to 2x (GPU) longer (default auto: "
         "scalar for chains of up to 3 joints)",
     ),
     "out": dict(),

@@ -130,8 +130,26 @@ def test_a_chain_that_starts_with_a_slide_matches_mujoco_in_both_sweeps(monkeypa
     np.testing.assert_allclose(ours[1], d.qfrc_bias, rtol=0, atol=1e-12)  # G
 
 
+@pytest.mark.parametrize("backend", ["cpu", "gpu"])
+def test_computed_once_returns_its_inputs_through_the_backends_store(monkeypatch, backend):
+    # a product with the identity on the CPU, an optimization barrier elsewhere (a GPU
+    # compiler turns so small a product into multiply-adds and fuses them again)
+    monkeypatch.setattr(jax, "default_backend", lambda: backend)
+    jax.clear_caches()  # the backend is read at trace time
+    q = jnp.linspace(-4.0, 4.0, 9)
+    xs = (jnp.cos(q), jnp.sin(q))
+    primitives = {e.primitive.name for e in jax.make_jaxpr(chain_module._computed_once)(*xs).eqns}
+    assert ("dot_general" in primitives) is (backend == "cpu")
+    assert ("optimization_barrier" in primitives) is (backend != "cpu")
+    for stored, x in zip(jax.jit(chain_module._computed_once)(*xs), xs, strict=True):
+        np.testing.assert_array_equal(stored, x)
+
+
+@pytest.mark.parametrize("backend", ["cpu", "gpu"])
 @pytest.mark.parametrize("once", [False, True])
-def test_the_sweeps_cos_sin_and_its_derivatives_equal_jnp(once):
+def test_the_sweeps_cos_sin_and_its_derivatives_equal_jnp(monkeypatch, once, backend):
+    monkeypatch.setattr(jax, "default_backend", lambda: backend)
+    jax.clear_caches()
     q = jnp.linspace(-4.0, 4.0, 9)
 
     def ours(k):
