@@ -761,9 +761,10 @@ def _computed_once(*xs):
     into its consumers (its pipeline removes `lax.optimization_barrier` before fusion); exact
     at full precision up to the sign of a zero: each entry is $x \\cdot 1$ plus zeros (here xs
     are cos and sin of one q, finite together or NaN together). Elsewhere through
-    `lax.optimization_barrier`: the GPU compiler strength-reduces so small a product into
-    multiply-adds and fuses them again (H100, arm6 in scalars, B = 16384: the product left
-    the rollout at 352M steps/s, like storing nothing, 346M; the barrier 534M, session 10)."""
+    `lax.optimization_barrier`: on a GPU the product stored nothing measurable (H100, arm6 in
+    scalars, B = 16384, session 10: 173M steps/s with it, 186M with nothing stored, 202M
+    behind the barrier; the product's final states equal the unstored ones bit for bit, as if
+    the compiler had turned so small a product into multiply-adds and fused them again)."""
     if jax.default_backend() != "cpu":
         return tuple(jax.lax.optimization_barrier(xs))
     x = jnp.stack(xs, axis=-1)

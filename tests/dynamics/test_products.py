@@ -132,8 +132,8 @@ def test_a_chain_that_starts_with_a_slide_matches_mujoco_in_both_sweeps(monkeypa
 
 @pytest.mark.parametrize("backend", ["cpu", "gpu"])
 def test_computed_once_returns_its_inputs_through_the_backends_store(monkeypatch, backend):
-    # a product with the identity on the CPU, an optimization barrier elsewhere (a GPU
-    # compiler turns so small a product into multiply-adds and fuses them again)
+    # a product with the identity on the CPU, an optimization barrier elsewhere (on a GPU
+    # the product stored nothing measurable)
     monkeypatch.setattr(jax, "default_backend", lambda: backend)
     jax.clear_caches()  # the backend is read at trace time
     q = jnp.linspace(-4.0, 4.0, 9)
