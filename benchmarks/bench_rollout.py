@@ -10,18 +10,21 @@ loop: the lecture's PID (`lagrax.control.make_pid`, gains from diag M(q0)) track
   there are several).
 - lagrax-L (two-link only): the same loop on a hand-written `LagrangianSystem` of the same arm
   (L written out in scalars): what the autodiff Lagrangian costs without the chain's algebra.
+- lagrax-q: `batch_rollout` under `jax.jit` (model, gains and initial states as arguments)
+  returning q and the divergence flag only, as MJX's batch does.
 - MJX: `jax.vmap` of `lagrax.dynamics.mjx.mjx_rollout` (a `lax.scan` of `mjx.step` with the
   same PID object as controller, torques through `qfrc_applied`).
 
 lagrax returns its whole `Trajectory` (t, q, qd, tau, the reference samples, masked after a
 divergence); MJX's jitted batch returns q and the divergence flag only, so XLA drops the rest
 of its trajectory. That favours MJX (on the CPU the whole `Trajectory` costs two-link 1.3x
-against q alone: RESULTS-rollout.md, "Session 10"). `--unroll` sets `lax.scan`'s unroll
-factor (control cycles per compiled loop iteration) for every engine alike: on a GPU each
-loop iteration costs launches and a host round trip for the loop condition. Reported: compile
-time (first call minus a timed call), run time (best of the timed calls), steps per second =
-B T / run time, and the ratio lagrax / MJX. Before timing, the engines' final states at B = 1
-are compared (they must agree to 1e-4 in float32, 1e-8 in float64).
+against q alone: RESULTS-rollout.md, "Session 10"); lagrax-q returns what MJX returns.
+`--unroll` sets `lax.scan`'s unroll factor (control cycles per compiled loop iteration) for
+every engine alike: on a GPU each loop iteration costs launches and a host round trip for the
+loop condition. Reported: compile time (first call minus a timed call), run time (best of the
+timed calls), steps per second = B T / run time, and the ratio lagrax / MJX. Before timing,
+the engines' final states at B = 1 are compared (they must agree to 1e-4 in float32, 1e-8 in
+float64).
 
 XLA_FLAGS: on CPU, MJX on chains of 5+ bodies is 10-100x slower with XLA's fusion emitters
 (jax >= 0.7; jax issue 33761, mujoco issue 2957). Every engine runs twice, in separate worker
@@ -153,15 +156,17 @@ def _rollout_fn(
     chain, pid, ref, q0s = _problem(model, dtype, B)
     if engine == "lagrax-L":
         chain = _hand_two_link(jnp)
-    if engine in ("lagrax", "lagrax-L"):
+    if engine in ("lagrax", "lagrax-L", "lagrax-q"):
 
-        def run():
+        def batch(chain, pid, q0s):
             traj = control.batch_rollout(
                 chain, pid, ref, q0s, steps=steps, integrator=integrator, unroll=unroll
             )
             return traj.q, traj.diverged
 
-        return run
+        if engine == "lagrax-q":  # jitted: XLA drops what is not returned, as for MJX
+            batch = jax.jit(batch)
+        return lambda: batch(chain, pid, q0s)
     from lagrax.dynamics.mjx import mjx_model, mjx_rollout
 
     _, m = mjx_model(chain)
