@@ -12,6 +12,9 @@ loop: the lecture's PID (`lagrax.control.make_pid`, gains from diag M(q0)) track
   (L written out in scalars): what the autodiff Lagrangian costs without the chain's algebra.
 - lagrax-q: `batch_rollout` under `jax.jit` (model, gains and initial states as arguments)
   returning q and the divergence flag only, as MJX's batch does.
+- lagrax-c: `batch_rollout(..., constant_system=True)`, the model compiled into the program
+  as constants (XLA folds the zeros and ones of its frames and inertias; the whole
+  `Trajectory` returned).
 - MJX: `jax.vmap` of `lagrax.dynamics.mjx.mjx_rollout` (a `lax.scan` of `mjx.step` with the
   same PID object as controller, torques through `qfrc_applied`).
 
@@ -156,11 +159,18 @@ def _rollout_fn(
     chain, pid, ref, q0s = _problem(model, dtype, B)
     if engine == "lagrax-L":
         chain = _hand_two_link(jnp)
-    if engine in ("lagrax", "lagrax-L", "lagrax-q"):
+    if engine in ("lagrax", "lagrax-L", "lagrax-q", "lagrax-c"):
 
         def batch(chain, pid, q0s):
             traj = control.batch_rollout(
-                chain, pid, ref, q0s, steps=steps, integrator=integrator, unroll=unroll
+                chain,
+                pid,
+                ref,
+                q0s,
+                steps=steps,
+                integrator=integrator,
+                unroll=unroll,
+                constant_system=engine == "lagrax-c",
             )
             return traj.q, traj.diverged
 

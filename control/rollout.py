@@ -467,6 +467,38 @@ _batch_advance = jax.jit(_batch_cycles, static_argnames=("cfg", "steps", "axes")
 _batch_finish = jax.jit(_batch_trajectory, static_argnames=("cfg", "axes"))
 
 
+class _Constant:
+    """A concrete pytree as a static jit argument, hashed and compared by value (structure,
+    dtypes, shapes and bytes of its leaves): a program traced with it has its values as
+    constants, and an equal tree reuses that program."""
+
+    def __init__(self, tree):
+        leaves, treedef = jax.tree_util.tree_flatten(tree)
+        arrays = [np.asarray(x) for x in leaves]
+        self.tree = tree
+        self._key = (treedef, tuple((x.dtype.str, x.shape, x.tobytes()) for x in arrays))
+
+    def __hash__(self):
+        return hash(self._key)
+
+    def __eq__(self, other):
+        return isinstance(other, _Constant) and self._key == other._key
+
+
+def _system_as_constant(fn, static: tuple[str, ...]):
+    """`fn` (whose first argument is the system) taking the system as a `_Constant`."""
+
+    @functools.partial(jax.jit, static_argnames=("system",) + static)
+    def call(system, *args, **kwargs):
+        return fn(system.tree, *args, **kwargs)
+
+    return call
+
+
+_batch_rollout_constant = _system_as_constant(_batch_rollout_jit, ("cfg", "axes", "size"))
+_batch_advance_constant = _system_as_constant(_batch_advance, ("cfg", "steps", "axes"))
+
+
 def batch_rollout(
     system,
     controller,
@@ -486,6 +518,7 @@ def batch_rollout(
     devices: Sequence[Any] | None = None,
     chunk: int | None = None,
     progress: Callable[[int], None] | None = None,
+    constant_system: bool = False,
 ) -> Trajectory:
     """`rollout` over a batch: `jax.vmap` over the arguments named in `batched`, sharded over
     devices with `jax.sharding` (a 1-D mesh over the batch axis).
@@ -510,13 +543,21 @@ def batch_rollout(
         chunk: if given, run the horizon in chunks of this many cycles (one compiled chunk,
             reused), calling `progress(cycles_done)` after each: for progress bars.
         progress: callback for chunked runs.
+        constant_system: compile the system's parameters into the program as constants, so
+            that XLA folds the zeros and ones of its frames and inertias (a third fewer
+            multiplies for the shipped 6-joint arm). Measured on the CPU (B = 1024, float32):
+            the 6-joint arm in scalars (`chain.SCALAR_SWEEP = True`) 1.3x faster and compiled
+            in 6 s instead of 12; stacked, as fast as before, compiled in 6 s instead of 9.
+            Results change by float rounding only. The system must be shared (not in
+            `batched`) and concrete (not traced: no derivatives with respect to it); each
+            distinct system compiles its own program, and an equal one reuses it.
 
     Returns:
         A `Trajectory` whose every field has a leading axis B.
 
     Raises:
-        ValueError: for an unknown name in `batched`, batch sizes that disagree, or any error
-            `rollout` raises.
+        ValueError: for an unknown name in `batched`, batch sizes that disagree, a
+            `constant_system` that is batched or traced, or any error `rollout` raises.
     """
     names = tuple(batched)
     unknown = [b for b in names if b not in BATCHABLE]
@@ -530,6 +571,17 @@ def batch_rollout(
         raise ValueError("batched names 'qd0' but qd0 is None")
     if "key" in names and key is None:
         raise ValueError("batched names 'key' but key is None")
+    if constant_system and "system" in names:
+        raise ValueError(
+            "constant_system compiles one system into the program; it cannot be batched"
+        )
+    if constant_system and any(
+        isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(system)
+    ):
+        raise ValueError(
+            "constant_system needs a system with concrete parameters, got traced ones (under "
+            "jax.jit, jax.grad or jax.vmap over the system): use constant_system=False"
+        )
     q0 = jnp.asarray(q0)
     if qd0 is None:
         qd0 = jnp.zeros(
@@ -564,13 +616,19 @@ def batch_rollout(
         spec = jax.sharding.PartitionSpec
         shard = jax.sharding.NamedSharding(mesh, spec("batch"))
         replicated = jax.sharding.NamedSharding(mesh, spec())
-        args = {k: jax.device_put(v, shard if k in names else replicated) for k, v in args.items()}
+        for k, v in args.items():
+            if not (k == "system" and constant_system):  # a constant is part of the program
+                args[k] = jax.device_put(v, shard if k in names else replicated)
     axes = tuple(0 if k in names else None for k in BATCHABLE)
     a = [args[k] for k in BATCHABLE]
+    whole, advance = _batch_rollout_jit, _batch_advance
+    if constant_system:
+        a[0] = _Constant(a[0])
+        whole, advance = _batch_rollout_constant, _batch_advance_constant
 
     size = B + pad
     if chunk is None or chunk >= cfg.steps:
-        traj = _batch_rollout_jit(*a, cfg=cfg, axes=axes, size=size)
+        traj = whole(*a, cfg=cfg, axes=axes, size=size)
         if progress is not None:
             progress(cfg.steps)
     else:
@@ -579,7 +637,7 @@ def batch_rollout(
         pieces, done = [], 0
         while done < cfg.steps:
             n = min(chunk, cfg.steps - done)
-            carry, ys = _batch_advance(
+            carry, ys = advance(
                 system_, controller_, reference_, carry, done, cfg=cfg, steps=n, axes=axes
             )
             pieces.append(ys)

@@ -336,6 +336,8 @@ def _run(args) -> int:
             batched=tuple(batched),
             chunk=chunk,
             progress=progress,
+            # one concrete plant per run: compiled in as constants (faster, shorter compiles)
+            constant_system="system" not in batched,
         )
         traj = jax.tree_util.tree_map(np.asarray, traj)
     except ValueError as e:

@@ -270,6 +270,43 @@ def test_no_retrace_on_new_values_or_after_an_optax_update(pid, ref):
     assert rollout_module._rollout_jit._cache_size() == size
 
 
+def test_a_constant_system_changes_no_result_and_compiles_once_per_value(pid, ref):
+    arm = planar_two_link()  # a chain, whose frames hold zeros and ones for XLA to fold
+    q0s = jnp.array([[0.1, -0.2], [0.3, 0.0]])
+    plain = batch_rollout(arm, pid, ref, q0s, steps=50)
+    size = rollout_module._batch_rollout_constant._cache_size()
+    for traj in (
+        batch_rollout(arm, pid, ref, q0s, steps=50, constant_system=True),
+        batch_rollout(planar_two_link(), pid, ref, q0s, steps=50, constant_system=True),
+        batch_rollout(arm, pid, ref, q0s, steps=50, chunk=20, constant_system=True),
+    ):
+        leaves = zip(jax.tree_util.tree_leaves(plain), jax.tree_util.tree_leaves(traj), strict=True)
+        for a, b in leaves:
+            np.testing.assert_allclose(b, a, rtol=1e-12, atol=1e-14)
+    assert rollout_module._batch_rollout_constant._cache_size() == size + 1  # equal values
+    heavier = with_payload(arm, 0.5)
+    batch_rollout(heavier, pid, ref, q0s, steps=50, constant_system=True)
+    assert rollout_module._batch_rollout_constant._cache_size() == size + 2
+
+    with pytest.raises(ValueError, match="constant_system compiles one system"):
+        batch_rollout(
+            jax.vmap(with_payload, (None, 0))(arm, jnp.array([0.0, 1.0])),
+            pid,
+            ref,
+            q0s,
+            steps=5,
+            batched=("system", "q0"),
+            constant_system=True,
+        )
+
+    def final(mass):
+        traj = batch_rollout(with_payload(arm, mass), pid, ref, q0s, steps=5, constant_system=True)
+        return traj.q[0, -1, 0]
+
+    with pytest.raises(ValueError, match="constant_system needs a system with concrete"):
+        jax.grad(final)(0.5)
+
+
 def test_batch_over_systems_states_and_keys_equals_a_loop(ref):
     pid = make_pid(KP, KI, KD, dt=DT, noise_std=1e-3)
     masses = jnp.array([0.0, 0.5, 2.0])
@@ -307,6 +344,9 @@ SHARDED = textwrap.dedent(
     single = batch_rollout(*args, steps=50, devices=jax.devices()[:1])
     assert sharded.q.shape == (7, 51, 2), sharded.q.shape
     np.testing.assert_allclose(sharded.q, single.q, rtol=1e-13, atol=1e-13)
+    constant = batch_rollout(*args, steps=50, constant_system=True)
+    np.testing.assert_allclose(constant.q, single.q, rtol=1e-12, atol=1e-12)
+    assert len(constant.q.sharding.device_set) == 4
     print("ok", len(sharded.q.sharding.device_set))
     """
 )
