@@ -571,17 +571,20 @@ def batch_rollout(
         raise ValueError("batched names 'qd0' but qd0 is None")
     if "key" in names and key is None:
         raise ValueError("batched names 'key' but key is None")
-    if constant_system and "system" in names:
-        raise ValueError(
-            "constant_system compiles one system into the program; it cannot be batched"
-        )
-    if constant_system and any(
-        isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(system)
-    ):
-        raise ValueError(
-            "constant_system needs a system with concrete parameters, got traced ones (under "
-            "jax.jit, jax.grad or jax.vmap over the system): use constant_system=False"
-        )
+    constant = None
+    if constant_system:
+        if "system" in names:
+            raise ValueError(
+                "constant_system compiles one system into the program; it cannot be batched"
+            )
+        try:
+            constant = _Constant(system)
+        except jax.errors.TracerArrayConversionError:
+            raise ValueError(
+                "constant_system needs a system with concrete parameters, got traced ones "
+                "(under jax.jit, jax.grad or jax.vmap over the system): use "
+                "constant_system=False"
+            ) from None
     q0 = jnp.asarray(q0)
     if qd0 is None:
         qd0 = jnp.zeros(
@@ -622,8 +625,8 @@ def batch_rollout(
     axes = tuple(0 if k in names else None for k in BATCHABLE)
     a = [args[k] for k in BATCHABLE]
     whole, advance = _batch_rollout_jit, _batch_advance
-    if constant_system:
-        a[0] = _Constant(a[0])
+    if constant is not None:
+        a[0] = constant
         whole, advance = _batch_rollout_constant, _batch_advance_constant
 
     size = B + pad
