@@ -434,6 +434,8 @@ def _batch_carry(controller, q0, qd0, key, *, axes, size: int) -> _Carry:
 
 
 def _batch_cycles(system, controller, reference, carry, k0, *, cfg, steps, axes):
+    system = _value(system)
+
     def fn(system, controller, reference, carry):
         return _advance(system, controller, reference, carry, k0, cfg, steps)
 
@@ -467,14 +469,16 @@ _batch_advance = jax.jit(_batch_cycles, static_argnames=("cfg", "steps", "axes")
 _batch_finish = jax.jit(_batch_trajectory, static_argnames=("cfg", "axes"))
 
 
+@jax.tree_util.register_pytree_node_class
 class _Constant:
-    """A concrete pytree as a static jit argument, hashed and compared by value (structure,
-    dtypes, shapes and bytes of its leaves): a program traced with it has its values as
-    constants, and an equal tree reuses that program."""
+    """A concrete pytree compiled into a jitted program: a pytree node with no leaves whose
+    static data is the tree, hashed and compared by value (structure, dtypes, shapes and bytes
+    of its leaves). A jitted function given one traces its values as constants, so XLA folds
+    them, and an equal tree reuses the compiled program. `_value` unwraps it."""
 
     def __init__(self, tree):
         leaves, treedef = jax.tree_util.tree_flatten(tree)
-        arrays = [np.asarray(x) for x in leaves]
+        arrays = [np.asarray(x) for x in leaves]  # TracerArrayConversionError if traced
         self.tree = tree
         self._key = (treedef, tuple((x.dtype.str, x.shape, x.tobytes()) for x in arrays))
 
@@ -484,19 +488,17 @@ class _Constant:
     def __eq__(self, other):
         return isinstance(other, _Constant) and self._key == other._key
 
+    def tree_flatten(self):
+        return (), self
 
-def _system_as_constant(fn, static: tuple[str, ...]):
-    """`fn` (whose first argument is the system) taking the system as a `_Constant`."""
-
-    @functools.partial(jax.jit, static_argnames=("system",) + static)
-    def call(system, *args, **kwargs):
-        return fn(system.tree, *args, **kwargs)
-
-    return call
+    @classmethod
+    def tree_unflatten(cls, constant, children):
+        return constant
 
 
-_batch_rollout_constant = _system_as_constant(_batch_rollout_jit, ("cfg", "axes", "size"))
-_batch_advance_constant = _system_as_constant(_batch_advance, ("cfg", "steps", "axes"))
+def _value(x):
+    """The tree a `_Constant` holds; anything else as it is."""
+    return x.tree if isinstance(x, _Constant) else x
 
 
 def batch_rollout(
@@ -548,9 +550,13 @@ def batch_rollout(
             multiplies for the shipped 6-joint arm). Measured on the CPU (B = 1024, float32):
             the 6-joint arm in scalars (`chain.SCALAR_SWEEP = True`) 1.3x faster and compiled
             in 6 s instead of 12; stacked, as fast as before, compiled in 6 s instead of 9.
-            Results change by float rounding only. The system must be shared (not in
-            `batched`) and concrete (not traced: no derivatives with respect to it); each
-            distinct system compiles its own program, and an equal one reuses it.
+            On an H200 (B = 16384): the 6-joint arm in scalars 2.4x faster (8.05x MJX),
+            stacked 1.2x, the two-link arm 1.5x, each compiled in less time. Without it the
+            chain's hoisted frames reach the compiled loop as hundreds of separate buffers
+            (the 6-joint arm's loop carries 516 values instead of 103). Results change by
+            float rounding only. The system must be shared (not in `batched`) and concrete
+            (not traced: no derivatives with respect to it); each distinct system compiles
+            its own program, and an equal one reuses it.
 
     Returns:
         A `Trajectory` whose every field has a leading axis B.
@@ -609,6 +615,8 @@ def batch_rollout(
     )
     args["q0"] = args["q0"].astype(q_one.dtype)
     args["qd0"] = args["qd0"].astype(q_one.dtype)
+    if constant is not None:
+        args["system"] = constant  # a pytree without leaves: part of the compiled program
 
     devices = list(jax.devices()) if devices is None else list(devices)
     pad = (-B) % len(devices) if len(devices) > 1 else 0
@@ -620,18 +628,13 @@ def batch_rollout(
         shard = jax.sharding.NamedSharding(mesh, spec("batch"))
         replicated = jax.sharding.NamedSharding(mesh, spec())
         for k, v in args.items():
-            if not (k == "system" and constant_system):  # a constant is part of the program
-                args[k] = jax.device_put(v, shard if k in names else replicated)
+            args[k] = jax.device_put(v, shard if k in names else replicated)
     axes = tuple(0 if k in names else None for k in BATCHABLE)
     a = [args[k] for k in BATCHABLE]
-    whole, advance = _batch_rollout_jit, _batch_advance
-    if constant is not None:
-        a[0] = constant
-        whole, advance = _batch_rollout_constant, _batch_advance_constant
 
     size = B + pad
     if chunk is None or chunk >= cfg.steps:
-        traj = whole(*a, cfg=cfg, axes=axes, size=size)
+        traj = _batch_rollout_jit(*a, cfg=cfg, axes=axes, size=size)
         if progress is not None:
             progress(cfg.steps)
     else:
@@ -640,7 +643,7 @@ def batch_rollout(
         pieces, done = [], 0
         while done < cfg.steps:
             n = min(chunk, cfg.steps - done)
-            carry, ys = advance(
+            carry, ys = _batch_advance(
                 system_, controller_, reference_, carry, done, cfg=cfg, steps=n, axes=axes
             )
             pieces.append(ys)

@@ -502,7 +502,8 @@ def _elementwise() -> bool:
 # in scalars (session 9, with `_cos_sin`): on the CPU (fusion off) rollouts 2-3x faster at B =
 # 256 to 1024 and the reverse-mode gain gradient 2.3x faster, but they compile in 8.7 s instead
 # of 6.5 s and 25 s instead of 17 s; on the H100 (session 10, B = 16384, `batch_rollout`)
-# rollouts 2.5x faster (199M steps/s, 3.6x MJX), compiled in 17 s instead of 9 s, and the
+# rollouts 2.5x faster (199M steps/s, 3.6x MJX), compiled in 17 s instead of 9 s (with
+# `batch_rollout(..., constant_system=True)` on an H200, session 11: 461M, 8.05x MJX), and the
 # forward-mode gain gradient 1.5x the rollout (H200). Elsewhere the longer compiles add up: with
 # scalars for 4-6 joints the test suite ran 10:54 instead of 8:40-9:30 (session 8), and each
 # notebook that uses the 6-joint arm 20-40 s longer. Default (None): scalars for chains of up to

@@ -49,6 +49,7 @@ import numpy as np
 import optax
 
 from lagrax.control import PID, Trajectory, apply_limit, as_reference, broadcast_batch, rollout
+from lagrax.control.rollout import _Constant, _value
 from lagrax.dynamics import Chain, gravity, mass_matrix
 from lagrax.dynamics.payload import scale_masses, with_payload
 from lagrax.optimize.cost import Cost, trajectory_cost
@@ -248,7 +249,7 @@ def _vector(x, n, dtype):
 def scenario(problem: "Problem", sc_one: Scenarios):
     """One scenario's `(system, controller, reference, q0, key)`, given its slice of the
     problem's `Scenarios` (every leaf without the batch axis; traceable)."""
-    system, pid = problem.system, problem.controller
+    system, pid = _value(problem.system), problem.controller
     n = problem.q0.shape[0]
     dtype = problem.q0.dtype
     if sc_one.payload is not None:
@@ -496,6 +497,22 @@ def make_problem(
     return problem
 
 
+def _plant_compiled_in(problem: Problem) -> Problem:
+    """The problem with its nominal plant compiled into the tuner's programs as constants
+    (`lagrax.control.rollout._Constant`), so XLA folds the zeros and ones of its frames and
+    inertias; payload and mass scenarios still act on it through traced masses. The plant is
+    fixed while gains are tuned, and an equal plant reuses the compiled programs. Measured
+    (session 11), 6-joint arm with `chain.SCALAR_SWEEP = True`: on the CPU the reverse-mode
+    gain gradient 2.2x faster and compiled in 25 s instead of 34 s, the default `lagrax
+    autotune --system arm6 --sweep scalar` 41 s instead of 60 s; on an H200 that command 112 s
+    instead of 147 s. The stacked form and the two-link arm's gradients run as fast as before
+    on the CPU. A traced plant (the whole tuner under a transformation) is left as it is."""
+    try:
+        return dataclasses.replace(problem, system=_Constant(problem.system))
+    except jax.errors.TracerArrayConversionError:
+        return problem
+
+
 def _scenario_rollout(problem: Problem, sc_one: Scenarios) -> Trajectory:
     system, pid, reference, q0, key = scenario(problem, sc_one)
     return rollout(
@@ -591,7 +608,7 @@ def compile_evaluate(problem: Problem, chunk: int, *, fast_compile: bool = False
     and `random_search(problem, ..., chunk=chunk)` call, so that a caller can prepare it ahead,
     e.g. in a thread while the tuner runs (XLA compiles without holding Python's GIL)."""
     fn = _evaluate_fast if fast_compile else _evaluate_jit
-    fn.lower(problem, _gain_shapes(problem, chunk)).compile()
+    fn.lower(_plant_compiled_in(problem), _gain_shapes(problem, chunk)).compile()
 
 
 def evaluate(
@@ -619,6 +636,7 @@ def evaluate(
     C = sizes.pop()
     chunk = C if chunk is None else int(chunk)
     fn = _evaluate_fast if fast_compile else _evaluate_jit
+    compiled_in = _plant_compiled_in(problem)
     costs, scen, trajs = [], [], []
     for start in range(0, C, chunk):
         part = {k: v[start : start + chunk] for k, v in gains_batch.items()}
@@ -627,7 +645,7 @@ def evaluate(
             part = {
                 k: jnp.concatenate([v, jnp.repeat(v[-1:], chunk - m, 0)]) for k, v in part.items()
             }
-        c, s, tr = fn(problem, part)
+        c, s, tr = fn(compiled_in, part)
         costs.append(np.asarray(c)[:m])
         scen.append(np.asarray(s)[:m])
         trajs.append(jax.tree_util.tree_map(lambda x, m=m: x[:m], tr))
@@ -1145,7 +1163,7 @@ def tune_gains(
     res = minimize(
         _log_objective,
         theta0,
-        problem,
+        _plant_compiled_in(problem),
         lower=log_lo,
         upper=log_hi,
         iters=iters,
@@ -1435,6 +1453,7 @@ def random_search(
     costs = np.empty(N)
     chunk = max(1, min(int(chunk), N))
     fn = _evaluate_fast if fast_compile else _evaluate_jit
+    compiled_in = _plant_compiled_in(problem)
     for start in range(0, N, chunk):
         m = min(chunk, N - start)
         part = {k: v[start : start + m] for k, v in samples.items()}
@@ -1442,7 +1461,7 @@ def random_search(
             part = {
                 k: np.concatenate([v, np.repeat(v[-1:], chunk - m, 0)]) for k, v in part.items()
             }
-        c, _, _ = fn(problem, {k: jnp.asarray(v, problem.q0.dtype) for k, v in part.items()})
+        c, _, _ = fn(compiled_in, {k: jnp.asarray(v, problem.q0.dtype) for k, v in part.items()})
         costs[start : start + m] = np.asarray(c)[:m]
         if callback is not None:
             callback((start + m) * B, float(np.nanmin(costs[: start + m])))

@@ -274,7 +274,7 @@ def test_a_constant_system_changes_no_result_and_compiles_once_per_value(pid, re
     arm = planar_two_link()  # a chain, whose frames hold zeros and ones for XLA to fold
     q0s = jnp.array([[0.1, -0.2], [0.3, 0.0]])
     plain = batch_rollout(arm, pid, ref, q0s, steps=50)
-    size = rollout_module._batch_rollout_constant._cache_size()
+    size = rollout_module._batch_rollout_jit._cache_size()
     for traj in (
         batch_rollout(arm, pid, ref, q0s, steps=50, constant_system=True),
         batch_rollout(planar_two_link(), pid, ref, q0s, steps=50, constant_system=True),
@@ -283,10 +283,10 @@ def test_a_constant_system_changes_no_result_and_compiles_once_per_value(pid, re
         leaves = zip(jax.tree_util.tree_leaves(plain), jax.tree_util.tree_leaves(traj), strict=True)
         for a, b in leaves:
             np.testing.assert_allclose(b, a, rtol=1e-12, atol=1e-14)
-    assert rollout_module._batch_rollout_constant._cache_size() == size + 1  # equal values
+    assert rollout_module._batch_rollout_jit._cache_size() == size + 1  # equal values
     heavier = with_payload(arm, 0.5)
     batch_rollout(heavier, pid, ref, q0s, steps=50, constant_system=True)
-    assert rollout_module._batch_rollout_constant._cache_size() == size + 2
+    assert rollout_module._batch_rollout_jit._cache_size() == size + 2
 
     with pytest.raises(ValueError, match="constant_system compiles one system"):
         batch_rollout(

@@ -199,6 +199,36 @@ def test_no_recompilation_on_a_second_call(cli_problem):
     ) == sizes
 
 
+def test_the_plant_is_compiled_in_and_changes_no_result(cli_problem):
+    # tune_gains, evaluate and random_search pass the nominal plant as a pytree without leaves
+    # (its values are constants of the program); the payload scenarios still act on it.
+    problem = cli_problem[0]
+    compiled_in = tune_module._plant_compiled_in(problem)
+    assert jax.tree_util.tree_leaves(compiled_in.system) == []
+    assert problem.scenarios.payload is not None
+    theta = {k: jnp.log(v)[None] for k, v in problem.controller.gains.items()}
+    vg = tune_module._value_and_grad_fast
+    fun = tune_module._log_objective
+    loss, grad, _ = vg(fun, theta, problem)
+    size = vg._cache_size()
+    loss_c, grad_c, _ = vg(fun, theta, compiled_in)
+    np.testing.assert_allclose(loss_c, loss, rtol=1e-12)
+    for k in grad:
+        np.testing.assert_allclose(grad_c[k], grad[k], rtol=1e-10, atol=1e-14)
+    copy = dataclasses.replace(problem, system=jax.tree_util.tree_map(jnp.array, problem.system))
+    vg(fun, theta, tune_module._plant_compiled_in(copy))  # equal values: the same program
+    assert vg._cache_size() == size + 1
+
+    def traced(system):  # a traced plant stays an argument
+        assert (
+            tune_module._plant_compiled_in(dataclasses.replace(problem, system=system)).system
+            is system
+        )
+        return jnp.zeros(())
+
+    jax.eval_shape(traced, problem.system)
+
+
 def test_random_search_accounting(cli_problem):
     problem = cli_problem[0]
     B = problem.batch
