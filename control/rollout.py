@@ -551,9 +551,7 @@ def batch_rollout(
             the 6-joint arm in scalars (`chain.SCALAR_SWEEP = True`) 1.3x faster and compiled
             in 6 s instead of 12; stacked, as fast as before, compiled in 6 s instead of 9.
             On an H200 (B = 16384): the 6-joint arm in scalars 2.4x faster (8.05x MJX),
-            stacked 1.2x, the two-link arm 1.5x, each compiled in less time. Without it the
-            chain's hoisted frames reach the compiled loop as hundreds of separate buffers
-            (the 6-joint arm's loop carries 516 values instead of 103). Results change by
+            stacked 1.2x, the two-link arm 1.5x, each compiled in less time. Results change by
             float rounding only. The system must be shared (not in `batched`) and concrete
             (not traced: no derivatives with respect to it); each distinct system compiles
             its own program, and an equal one reuses it.
