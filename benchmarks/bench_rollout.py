@@ -15,6 +15,8 @@ loop: the lecture's PID (`lagrax.control.make_pid`, gains from diag M(q0)) track
 - lagrax-c: `batch_rollout(..., constant_system=True)`, the model compiled into the program
   as constants (XLA folds the zeros and ones of its frames and inertias; the whole
   `Trajectory` returned).
+- lagrax-qc: both: `constant_system=True` under `jax.jit` (gains and initial states as
+  arguments, the model closed over) returning q and the divergence flag only.
 - MJX: `jax.vmap` of `lagrax.dynamics.mjx.mjx_rollout` (a `lax.scan` of `mjx.step` with the
   same PID object as controller, torques through `qfrc_applied`).
 
@@ -159,7 +161,7 @@ def _rollout_fn(
     chain, pid, ref, q0s = _problem(model, dtype, B)
     if engine == "lagrax-L":
         chain = _hand_two_link(jnp)
-    if engine in ("lagrax", "lagrax-L", "lagrax-q", "lagrax-c"):
+    if engine in ("lagrax", "lagrax-L", "lagrax-q", "lagrax-c", "lagrax-qc"):
 
         def batch(chain, pid, q0s):
             traj = control.batch_rollout(
@@ -170,12 +172,15 @@ def _rollout_fn(
                 steps=steps,
                 integrator=integrator,
                 unroll=unroll,
-                constant_system=engine == "lagrax-c",
+                constant_system=engine in ("lagrax-c", "lagrax-qc"),
             )
             return traj.q, traj.diverged
 
         if engine == "lagrax-q":  # jitted: XLA drops what is not returned, as for MJX
             batch = jax.jit(batch)
+        if engine == "lagrax-qc":  # the model closed over: concrete, so compiled in
+            jitted = jax.jit(lambda pid, q0s: batch(chain, pid, q0s))
+            return lambda: jitted(pid, q0s)
         return lambda: batch(chain, pid, q0s)
     from lagrax.dynamics.mjx import mjx_model, mjx_rollout
 
