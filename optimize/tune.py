@@ -30,6 +30,13 @@ log-uniformly in the same box with a simulation budget. Simulations are counted 
 everywhere: one rollout is 1, so one evaluation of J (with or without its gradient) costs B,
 and one tuner iteration S B.
 
+Compilation: `tune_gains`, `evaluate` and `random_search` compile the problem's nominal plant
+into their programs as constants (XLA folds the zeros and ones of its frames and inertias;
+the 6-joint arm's scalar-sweep gradient runs 2.2x faster on the CPU). New values of the
+gains, cost weights, scenarios, limits or reference reuse a compiled program (same shapes and
+options); a different plant (other link masses, say) compiles anew, and an equal one reuses
+it.
+
 Long horizons: reverse mode through the rollout's `lax.scan` stores every step;
 `checkpoint=c` (as in `lagrax.control.rollout`) bounds that memory. Gradient norms are
 recorded in the history: a horizon long enough to make the closed loop chaotic shows up as
