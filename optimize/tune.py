@@ -35,7 +35,7 @@ into their programs as constants (XLA folds the zeros and ones of its frames and
 the 6-joint arm's scalar-sweep gradient runs 2.2x faster on the CPU). New values of the
 gains, cost weights, scenarios, limits or reference reuse a compiled program (same shapes and
 options); a different plant (other link masses, say) compiles anew, and an equal one reuses
-it.
+it (`make_problem(..., constant_plant=False)` passes it as an argument instead).
 
 Long horizons: reverse mode through the rollout's `lax.scan` stores every step;
 `checkpoint=c` (as in `lagrax.control.rollout`) bounds that memory. Gradient norms are
@@ -325,7 +325,15 @@ def robust_reduce(costs, robust: str = "mean") -> jax.Array:
 @functools.partial(
     jax.tree_util.register_dataclass,
     data_fields=["system", "controller", "reference", "q0", "qd0", "scenarios", "cost"],
-    meta_fields=["steps", "integrator", "substeps", "checkpoint", "robust", "bound"],
+    meta_fields=[
+        "steps",
+        "integrator",
+        "substeps",
+        "checkpoint",
+        "robust",
+        "bound",
+        "constant_plant",
+    ],
 )
 @dataclasses.dataclass(frozen=True)
 class Problem:
@@ -346,6 +354,8 @@ class Problem:
         checkpoint: None or the rollout's `jax.checkpoint` chunk length.
         robust: "mean", "worst" or "cvar:ALPHA".
         bound: the rollout's divergence bound on |q|, |qd|.
+        constant_plant: compile `system` into the tuner's programs as constants (see
+            `make_problem`).
     """
 
     system: Any
@@ -361,6 +371,7 @@ class Problem:
     checkpoint: int | None = None
     robust: str = "mean"
     bound: float = 1e4
+    constant_plant: bool = True
 
     @property
     def dt(self) -> float:
@@ -402,6 +413,7 @@ def make_problem(
     checkpoint: int | None = None,
     robust: str = "mean",
     bound: float = 1e4,
+    constant_plant: bool = True,
 ) -> Problem:
     """Build and check a tuning `Problem`.
 
@@ -421,6 +433,11 @@ def make_problem(
         cost: `Cost` weights (default `Cost()`, MSE tracking only).
         integrator, substeps, checkpoint, bound: as in `lagrax.control.rollout`.
         robust: "mean", "worst" or "cvar:ALPHA".
+        constant_plant: compile the plant into the programs of `tune_gains`, `evaluate` and
+            `random_search` as constants, so XLA folds the zeros and ones of its frames and
+            inertias (faster; payload and mass scenarios still act on it). A different plant
+            then compiles anew. False passes it as an argument: problems that differ only in
+            their plant (a loop over link lengths, say) share compiled programs.
 
     Raises:
         ValueError: for a controller that is not a PID, matrix gains, scenario fields whose
@@ -499,6 +516,7 @@ def make_problem(
         checkpoint=checkpoint,
         robust=robust,
         bound=float(bound),
+        constant_plant=bool(constant_plant),
     )
     jax.eval_shape(lambda p: _scenario_rollout(p, _index(p.scenarios, 0)), problem)
     return problem
@@ -513,7 +531,10 @@ def _plant_compiled_in(problem: Problem) -> Problem:
     gain gradient 2.2x faster and compiled in 25 s instead of 34 s, the default `lagrax
     autotune --system arm6 --sweep scalar` 41 s instead of 60 s; on an H200 that command 112 s
     instead of 147 s. The stacked form and the two-link arm's gradients run as fast as before
-    on the CPU. A traced plant (the whole tuner under a transformation) is left as it is."""
+    on the CPU. A traced plant (the whole tuner under a transformation) is left as it is, and
+    so is the plant of a problem made with `constant_plant=False`."""
+    if not problem.constant_plant:
+        return problem
     try:
         return dataclasses.replace(problem, system=_Constant(problem.system))
     except jax.errors.TracerArrayConversionError:

@@ -201,7 +201,8 @@ def test_no_recompilation_on_a_second_call(cli_problem):
 
 def test_the_plant_is_compiled_in_and_changes_no_result(cli_problem):
     # tune_gains, evaluate and random_search pass the nominal plant as a pytree without leaves
-    # (its values are constants of the program); the payload scenarios still act on it.
+    # (its values are constants of the program) unless the problem opts out; the payload
+    # scenarios still act on it.
     problem = cli_problem[0]
     compiled_in = tune_module._plant_compiled_in(problem)
     assert jax.tree_util.tree_leaves(compiled_in.system) == []
@@ -227,6 +228,8 @@ def test_the_plant_is_compiled_in_and_changes_no_result(cli_problem):
         return jnp.zeros(())
 
     jax.eval_shape(traced, problem.system)
+    as_argument = problem.replace(constant_plant=False)  # opted out: plants share programs
+    assert tune_module._plant_compiled_in(as_argument).system is as_argument.system
 
 
 def test_random_search_accounting(cli_problem):
