@@ -10,6 +10,7 @@ status 2. Plain Python: nothing here imports JAX before a command runs.
 """
 
 import argparse
+import contextlib
 import math
 import pathlib
 import sys
@@ -72,7 +73,9 @@ _SPECS: dict[str, dict] = {
         help="the chain's Lagrangian sweep in stacked arrays or scalar components: scalar "
         "simulates a 6-joint arm 2-3x faster on a CPU and 2.5x faster on a GPU (its CPU "
         "gradients 2.3x), but compiles 1.3-1.5x (CPU) to 2x (GPU) longer (default auto: "
-        "scalar for chains of up to 3 joints)",
+        "scalar for chains of up to 3 joints, and in lagrax simulate on a CPU for PID runs "
+        "of a fixed plant of 10^6 steps (batch x steps) or more, where the plant is compiled "
+        "in and scalars compile about as fast)",
     ),
     "out": dict(),
     "no-plot": dict(action="store_true"),
@@ -377,29 +380,36 @@ def out_dir(text: str) -> pathlib.Path:
     return out
 
 
-def run(command: str, body: Callable[[argparse.Namespace], int], args) -> int:
-    """`body(args)` under the chosen --sweep; a `UsageError` becomes one line on stderr and
-    exit status 2.
-
-    A forced sweep sets `chain.SCALAR_SWEEP` for the command only. The form is read at trace
-    time, so JAX's caches are cleared before (the form applies even where this process traced
-    the same shapes already: a command called from Python) and after (nothing traced under it
-    outlives the command)."""
+@contextlib.contextmanager
+def sweep_form(scalar: bool | None):
+    """`chain.SCALAR_SWEEP = scalar` inside the block (None: unchanged). The form is read at
+    trace time, so JAX's caches are cleared before (the form applies even where this process
+    traced the same shapes already: a command called from Python) and after (nothing traced
+    under it outlives the block)."""
+    if scalar is None:
+        yield
+        return
     import jax
 
     from lagrax.dynamics import chain
 
     previous = chain.SCALAR_SWEEP
-    forced = {"auto": None, "stacked": False, "scalar": True}[args.sweep]
-    if forced is not None:
-        jax.clear_caches()
-        chain.SCALAR_SWEEP = forced
+    jax.clear_caches()
+    chain.SCALAR_SWEEP = scalar
     try:
-        return body(args)
+        yield
+    finally:
+        chain.SCALAR_SWEEP = previous
+        jax.clear_caches()
+
+
+def run(command: str, body: Callable[[argparse.Namespace], int], args) -> int:
+    """`body(args)` under the chosen --sweep (`sweep_form`: a forced sweep sets
+    `chain.SCALAR_SWEEP` for the command only); a `UsageError` becomes one line on stderr and
+    exit status 2."""
+    try:
+        with sweep_form({"auto": None, "stacked": False, "scalar": True}[args.sweep]):
+            return body(args)
     except UsageError as e:
         print(f"lagrax {command}: error: {e}", file=sys.stderr)
         return 2
-    finally:
-        if forced is not None:
-            chain.SCALAR_SWEEP = previous
-            jax.clear_caches()

@@ -197,6 +197,33 @@ def _default_gains(system, q0, controller: str):
     return kp, ki, kd
 
 
+# With the plant compiled in (`constant_system`), the sweep of a longer chain in scalars
+# compiles on the CPU about as fast as stacked and runs 3x faster (session 11, 6-joint arm,
+# B = 16384: 2.33M against 716k steps/s, compiled in 7.9 s against 6.5 s; B = 1: 4.9 s
+# against 3.1 s for nothing gained): `--sweep auto` takes scalars there for runs of this many
+# steps (B T) or more. On a GPU scalars compile 3.5x longer (23 s against 6.7 s), and a
+# controller with a model (pd-gravity, computed torque) differentiates a traced chain, whose
+# scalar sweep compiles longer: both stay stacked.
+_SCALAR_WORK = 1_000_000
+
+
+def _auto_scalar(args, n: int, batched, ctrl_name: str) -> bool | None:
+    """`--sweep auto`'s form for this run: True (scalars) for a long PID run on the CPU of a
+    fixed chain of more than 3 joints, else None (the library's default)."""
+    import jax
+
+    if (
+        args.sweep == "auto"
+        and n > 3
+        and "system" not in batched
+        and ctrl_name == "pid"
+        and jax.default_backend() == "cpu"
+        and args.batch * args.steps >= _SCALAR_WORK
+    ):
+        return True
+    return None
+
+
 def _chunk(steps: int, work: int, quiet: bool) -> int | None:
     """Cycles per call for the progress bar: only for long runs; a divisor of steps when one
     is near a tenth (one compiled chunk)."""
@@ -223,6 +250,7 @@ def _run(args) -> int:
     import jax.numpy as jnp
 
     from lagrax import control
+    from lagrax.dynamics import chain as chain_module
     from lagrax.dynamics import scale_masses, with_payload
 
     dtype = jnp.float64 if args.precision == "float64" else jnp.float32
@@ -322,23 +350,25 @@ def _run(args) -> int:
         progress = None
     start = time.perf_counter()
     try:
-        traj = control.batch_rollout(
-            plant,
-            ctrl,
-            reference,
-            jnp.asarray(q0s, dtype),
-            steps=args.steps,
-            dt=args.dt,
-            integrator=args.integrator,
-            substeps=args.substeps,
-            unroll=args.unroll,
-            key=key,
-            batched=tuple(batched),
-            chunk=chunk,
-            progress=progress,
-            # one concrete plant per run: compiled in as constants (faster, shorter compiles)
-            constant_system="system" not in batched,
-        )
+        with _options.sweep_form(_auto_scalar(args, n, batched, ctrl_name)):
+            sweep = "scalar" if chain_module._scalar_sweep(system) else "stacked"
+            traj = control.batch_rollout(
+                plant,
+                ctrl,
+                reference,
+                jnp.asarray(q0s, dtype),
+                steps=args.steps,
+                dt=args.dt,
+                integrator=args.integrator,
+                substeps=args.substeps,
+                unroll=args.unroll,
+                key=key,
+                batched=tuple(batched),
+                chunk=chunk,
+                progress=progress,
+                # one concrete plant per run: compiled in as constants (faster, shorter compiles)
+                constant_system="system" not in batched,
+            )
         traj = jax.tree_util.tree_map(np.asarray, traj)
     except ValueError as e:
         raise UsageError(str(e)) from None
@@ -382,6 +412,7 @@ def _run(args) -> int:
         gains=None if gains is None else {k: v.tolist() for k, v in gains.items()},
         randomize_resolved={k: list(v) for k, v in randomize.items()},
         batched=batched,
+        sweep_resolved=sweep,
     )
     import lagrax
 

@@ -73,6 +73,29 @@ def test_both_sweeps_give_the_same_trajectories_and_the_default_is_restored(tmp_
         np.testing.assert_allclose(runs["stacked"][key], runs["auto"][key], rtol=0, atol=1e-10)
 
 
+def test_auto_takes_scalars_for_a_long_run_of_a_fixed_longer_chain(tmp_path, monkeypatch):
+    # --sweep auto: scalars for a long PID run of a fixed chain of more than 3 joints on the CPU
+    # (compiled in, they compile about as fast as stacked and run 3x faster), stacked for a
+    # short run or a randomised plant. The threshold is lowered to keep the runs small.
+    from lagrax import simulate
+    from lagrax.dynamics import chain
+
+    monkeypatch.setattr(simulate, "_SCALAR_WORK", 2 * 40)
+    runs = {
+        "long": ["--batch", "2"],
+        "short": [],
+        "randomised": ["--batch", "2", "--randomize", "payload=0:1"],
+    }
+    forms = {}
+    for name, extra in runs.items():
+        out = tmp_path / name
+        args = ["simulate", "--system", "arm6", *extra, "--no-plot", "--out", str(out), *STEPS]
+        assert cli.main(args) == 0
+        assert chain.SCALAR_SWEEP is None
+        forms[name] = json.loads((out / "summary.json").read_text())["config"]["sweep_resolved"]
+    assert forms == {"long": "scalar", "short": "stacked", "randomised": "stacked"}
+
+
 @pytest.mark.parametrize(
     ("args", "message"),
     [
