@@ -625,8 +625,7 @@ def batch_rollout(
         spec = jax.sharding.PartitionSpec
         shard = jax.sharding.NamedSharding(mesh, spec("batch"))
         replicated = jax.sharding.NamedSharding(mesh, spec())
-        for k, v in args.items():
-            args[k] = jax.device_put(v, shard if k in names else replicated)
+        args = {k: jax.device_put(v, shard if k in names else replicated) for k, v in args.items()}
     axes = tuple(0 if k in names else None for k in BATCHABLE)
     a = [args[k] for k in BATCHABLE]
 
