@@ -52,7 +52,7 @@ Usage (from the repository root):
     python benchmarks/bench_rollout.py --batches 1,1024 --models two_link --json out.json
     options: --steps --dtype float32|float64 --integrator euler|rk4 --engines lagrax,mjx
              --fusion on,off --unroll 1,8 --max-seconds --grad-batch --no-grad --no-memory
-             --markdown PATH
+             --markdown PATH --payload LO:HI (a randomised plant per lagrax rollout)
     forms of L's derivatives other than lagrax's choice (to re-measure that choice on
     another backend): --scalar-sweep on|off  --velocity-components N (6 or less: arm6's
     velocities stay an array)
@@ -150,17 +150,33 @@ def _time(fn, repeats: int):
 
 
 def _rollout_fn(
-    engine: str, model: str, dtype: str, B: int, steps: int, integrator: str, unroll: int
+    engine: str,
+    model: str,
+    dtype: str,
+    B: int,
+    steps: int,
+    integrator: str,
+    unroll: int,
+    payload: list[float] | None = None,
 ):
-    """A no-argument function running the batch; also returns (final q of rollout 0, diverged)."""
+    """A no-argument function running the batch; also returns (final q of rollout 0, diverged).
+    With `payload` (lo, hi), each of lagrax's rollouts (not lagrax-L's) gets its own plant: a
+    seeded uniform payload in [lo, hi] kg at the last link (`with_payload`)."""
     import jax
     import jax.numpy as jnp
+    import numpy as np
 
     from lagrax import control
+    from lagrax.dynamics import with_payload
 
     chain, pid, ref, q0s = _problem(model, dtype, B)
+    batched = ("q0",)
     if engine == "lagrax-L":
         chain = _hand_two_link(jnp)
+    elif payload is not None and engine.startswith("lagrax"):
+        masses = np.random.default_rng(1).uniform(*payload, size=B)
+        chain = jax.vmap(with_payload, (None, 0))(chain, jnp.asarray(masses, q0s.dtype))
+        batched = ("system", "q0")
     if engine in ("lagrax", "lagrax-L", "lagrax-q", "lagrax-c", "lagrax-qc"):
 
         def batch(chain, pid, q0s):
@@ -172,6 +188,7 @@ def _rollout_fn(
                 steps=steps,
                 integrator=integrator,
                 unroll=unroll,
+                batched=batched,
                 constant_system=engine in ("lagrax-c", "lagrax-qc"),
             )
             return traj.q, traj.diverged
@@ -243,6 +260,7 @@ def _worker_rollouts(spec: dict) -> None:
                 spec["steps"],
                 spec["integrator"],
                 spec["unroll"],
+                spec.get("payload"),
             )
             start = time.perf_counter()
             out = jax.block_until_ready(fn())
@@ -454,6 +472,12 @@ def _tables(records: list[dict], machine: dict, args) -> str:
     )
     if machine.get("forms"):  # saved with the records, so --render shows the run's own
         lines.append("lagrax forms overridden: " + ", ".join(machine["forms"]) + ".")
+    if machine.get("payload"):
+        lo, hi = machine["payload"]
+        lines.append(
+            f"lagrax's plants randomised: a payload uniform in [{lo:g}, {hi:g}] kg at the last "
+            "link, one plant per rollout (batched); MJX and lagrax-L run the nominal plant."
+        )
     lines.append("")
     lines.append(
         "| model | B | engine | fusion | unroll | steps/s | run s | compile s "
@@ -545,7 +569,7 @@ def _tables(records: list[dict], machine: dict, args) -> str:
                 f"| {r['model']} | {r['steps']} | {r['checkpoint'] or 'none'} | "
                 f"{r['temp_bytes'] / 2**20:.1f} | {r['compile_s']:.3g} |"
             )
-    checks = _parity(roll)
+    checks = [] if machine.get("payload") else _parity(roll)
     if checks:
         lines.append("")
         lines.append("Parity at B = 1 (final state, max |q_lagrax - q_MJX|): " + "; ".join(checks))
@@ -612,6 +636,10 @@ def main(argv=None) -> int:
         type=int,
         help="largest chain whose velocities are differentiated as scalars (default: lagrax's, 8)",
     )
+    p.add_argument(
+        "--payload",
+        help="LO:HI: lagrax's rollouts each get a plant with a seeded payload in [LO, HI] kg",
+    )
     p.add_argument("--no-memory", action="store_true")
     p.add_argument(
         "--memory-steps", type=int, help="horizon of the memory measurement (default 10000)"
@@ -629,6 +657,14 @@ def main(argv=None) -> int:
     args.models = [m for m in args.models.split(",") if m]
     args.scalar_sweep = {"auto": None, "on": True, "off": False}[args.scalar_sweep]
     args.unroll = [int(u) for u in args.unroll.split(",") if u]
+    if args.payload is not None:
+        try:
+            lo, hi = (float(x) for x in args.payload.split(":"))
+        except ValueError:
+            p.error(f"--payload takes LO:HI in kg (e.g. 0:2), got {args.payload!r}")
+        if not 0 <= lo <= hi:
+            p.error(f"--payload needs 0 <= LO <= HI, got {args.payload!r}")
+        args.payload = [lo, hi]
     engines = [e for e in args.engines.split(",") if e]
     if args.render:
         saved = json.loads(Path(args.render).read_text())
@@ -643,6 +679,7 @@ def main(argv=None) -> int:
         )
         if value is not None
     ]
+    machine["payload"] = args.payload
     fusions = [f for f in args.fusion.split(",") if f] if machine["backend"] == "cpu" else ["n/a"]
     if "off" in fusions and not fusion_flag_supported():  # jaxlib >= 0.11 has no such flag
         print("# jaxlib >= 0.11: no --xla_cpu_use_fusion_emitters, fusion on only", file=sys.stderr)
@@ -668,6 +705,7 @@ def main(argv=None) -> int:
         repeats=args.repeats,
         scalar_sweep=args.scalar_sweep,
         velocity_components=args.velocity_components,
+        payload=args.payload,
     )
     for model in args.models:
         model_engines = [e for e in engines if e != "lagrax-L" or model == "two_link"]

@@ -434,10 +434,8 @@ def _batch_carry(controller, q0, qd0, key, *, axes, size: int) -> _Carry:
 
 
 def _batch_cycles(system, controller, reference, carry, k0, *, cfg, steps, axes):
-    system = _value(system)
-
     def fn(system, controller, reference, carry):
-        return _advance(system, controller, reference, carry, k0, cfg, steps)
+        return _advance(_value(system), controller, reference, carry, k0, cfg, steps)
 
     return jax.vmap(fn, in_axes=(axes[0], axes[1], axes[2], 0))(
         system, controller, reference, carry
@@ -469,36 +467,65 @@ _batch_advance = jax.jit(_batch_cycles, static_argnames=("cfg", "steps", "axes")
 _batch_finish = jax.jit(_batch_trajectory, static_argnames=("cfg", "axes"))
 
 
-@jax.tree_util.register_pytree_node_class
-class _Constant:
-    """A concrete pytree compiled into a jitted program: a pytree node with no leaves whose
-    static data is the tree, hashed and compared by value (structure, dtypes, shapes and bytes
-    of its leaves). A jitted function given one traces its values as constants, so XLA folds
-    them, and an equal tree reuses the compiled program. `_value` unwraps it."""
+class _Constants:
+    """The static half of a `_Constant`: the tree's structure, which of its leaves are constant
+    (`same`), and their values; hashed and compared by value (dtypes, shapes and bytes)."""
 
-    def __init__(self, tree):
-        leaves, treedef = jax.tree_util.tree_flatten(tree)
-        arrays = [np.asarray(x) for x in leaves]  # TracerArrayConversionError if traced
-        self.tree = tree
-        self._key = (treedef, tuple((x.dtype.str, x.shape, x.tobytes()) for x in arrays))
+    def __init__(self, treedef, same: tuple[bool, ...], values: tuple[Any, ...]):
+        self.treedef, self.same, self.values = treedef, same, values
+        arrays = [np.asarray(x) for x in values]
+        self._key = (treedef, same, tuple((x.dtype.str, x.shape, x.tobytes()) for x in arrays))
 
     def __hash__(self):
         return hash(self._key)
 
     def __eq__(self, other):
-        return isinstance(other, _Constant) and self._key == other._key
+        return isinstance(other, _Constants) and self._key == other._key
+
+
+@jax.tree_util.register_pytree_node_class
+class _Constant:
+    """A concrete pytree compiled into a jitted program: a pytree node whose static data is
+    the tree's constant leaves (`_Constants`). A jitted function given one traces those values
+    as constants, so XLA folds them, and an equal tree reuses the compiled program. `_value`
+    gives the tree back.
+
+    `batched=True` takes a batch of trees (a leading axis on every leaf): a leaf equal across
+    the batch is compiled in once, without its batch axis, and a leaf that varies stays a
+    child (a traced, batched argument), so a batch of plants that differ in their masses alone
+    keeps their geometry constant. Otherwise the node has no children."""
+
+    def __init__(self, tree, batched: bool = False):
+        leaves, treedef = jax.tree_util.tree_flatten(tree)
+        arrays = [np.asarray(x) for x in leaves]  # TracerArrayConversionError if traced
+        same = tuple(not batched or bool(np.all(x == x[:1])) for x in arrays)
+        values = tuple(
+            (jnp.asarray(a[0]) if batched else x)
+            for x, a, s in zip(leaves, arrays, same, strict=True)
+            if s
+        )
+        self.constants = _Constants(treedef, same, values)
+        self.varying = tuple(x for x, s in zip(leaves, same, strict=True) if not s)
+
+    def tree(self):
+        """The whole tree: the constant leaves and the varying ones in their places."""
+        constants, varying = iter(self.constants.values), iter(self.varying)
+        leaves = [next(constants) if s else next(varying) for s in self.constants.same]
+        return jax.tree_util.tree_unflatten(self.constants.treedef, leaves)
 
     def tree_flatten(self):
-        return (), self
+        return self.varying, self.constants
 
     @classmethod
-    def tree_unflatten(cls, constant, children):
-        return constant
+    def tree_unflatten(cls, constants, varying):
+        node = object.__new__(cls)
+        node.constants, node.varying = constants, tuple(varying)
+        return node
 
 
 def _value(x):
     """The tree a `_Constant` holds; anything else as it is."""
-    return x.tree if isinstance(x, _Constant) else x
+    return x.tree() if isinstance(x, _Constant) else x
 
 
 def batch_rollout(
@@ -552,16 +579,20 @@ def batch_rollout(
             in 6 s instead of 12; stacked, as fast as before, compiled in 6 s instead of 9.
             On an H200 (B = 16384): the 6-joint arm in scalars 2.4x faster (8.05x MJX),
             stacked 1.2x, the two-link arm 1.5x, each compiled in less time. Results change by
-            float rounding only. The system must be shared (not in `batched`) and concrete
-            (not traced: no derivatives with respect to it); each distinct system compiles
-            its own program, and an equal one reuses it.
+            float rounding only. The system must be concrete (not traced: no derivatives
+            with respect to it); each distinct system compiles its own program, and an equal
+            one reuses it. A batched system (in `batched`) compiles in the leaves its batch
+            shares and keeps the others batched arguments: plants that differ in payload or
+            masses keep their geometry constant, and new masses reuse the program (the
+            6-joint arm in scalars with a payload per rollout, CPU, B = 1024: 1.56x faster,
+            compiled in 8.6 s instead of 10.9).
 
     Returns:
         A `Trajectory` whose every field has a leading axis B.
 
     Raises:
         ValueError: for an unknown name in `batched`, batch sizes that disagree, a
-            `constant_system` that is batched or traced, or any error `rollout` raises.
+            `constant_system` that is traced, or any error `rollout` raises.
     """
     names = tuple(batched)
     unknown = [b for b in names if b not in BATCHABLE]
@@ -575,20 +606,6 @@ def batch_rollout(
         raise ValueError("batched names 'qd0' but qd0 is None")
     if "key" in names and key is None:
         raise ValueError("batched names 'key' but key is None")
-    constant = None
-    if constant_system:
-        if "system" in names:
-            raise ValueError(
-                "constant_system compiles one system into the program; it cannot be batched"
-            )
-        try:
-            constant = _Constant(system)
-        except jax.errors.TracerArrayConversionError:
-            raise ValueError(
-                "constant_system needs a system with concrete parameters, got traced ones "
-                "(under jax.jit, jax.grad or jax.vmap over the system): use "
-                "constant_system=False"
-            ) from None
     q0 = jnp.asarray(q0)
     if qd0 is None:
         qd0 = jnp.zeros(
@@ -613,8 +630,15 @@ def batch_rollout(
     )
     args["q0"] = args["q0"].astype(q_one.dtype)
     args["qd0"] = args["qd0"].astype(q_one.dtype)
-    if constant is not None:
-        args["system"] = constant  # a pytree without leaves: part of the compiled program
+    if constant_system:  # the system's constant leaves become part of the compiled program
+        try:
+            args["system"] = _Constant(system, batched="system" in names)
+        except jax.errors.TracerArrayConversionError:
+            raise ValueError(
+                "constant_system needs a system with concrete parameters, got traced ones "
+                "(under jax.jit, jax.grad or jax.vmap over the system): use "
+                "constant_system=False"
+            ) from None
 
     devices = list(jax.devices()) if devices is None else list(devices)
     pad = (-B) % len(devices) if len(devices) > 1 else 0

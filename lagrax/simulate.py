@@ -201,21 +201,22 @@ def _default_gains(system, q0, controller: str):
 # compiles on the CPU about as fast as stacked and runs 3x faster (session 11, 6-joint arm,
 # B = 16384: 2.33M against 716k steps/s, compiled in 7.9 s against 6.5 s; B = 1: 4.9 s
 # against 3.1 s for nothing gained): `--sweep auto` takes scalars there for runs of this many
-# steps (B T) or more. On a GPU scalars compile 3.5x longer (23 s against 6.7 s), and a
+# steps (B T) or more. A randomised plant keeps its geometry compiled in (session 12, B =
+# 16384, payload 0-2 kg: 22.9 s instead of 37.5 s in all, compile included). On a GPU scalars
+# compile 3.5x longer (23 s against 6.7 s), and a
 # controller with a model (pd-gravity, computed torque) differentiates a traced chain, whose
 # scalar sweep compiles longer: both stay stacked.
 _SCALAR_WORK = 1_000_000
 
 
-def _auto_scalar(args, n: int, batched, ctrl_name: str) -> bool | None:
+def _auto_scalar(args, n: int, ctrl_name: str) -> bool | None:
     """`--sweep auto`'s form for this run: True (scalars) for a long PID run on the CPU of a
-    fixed chain of more than 3 joints, else None (the library's default)."""
+    chain of more than 3 joints, else None (the library's default)."""
     import jax
 
     if (
         args.sweep == "auto"
         and n > 3
-        and "system" not in batched
         and ctrl_name == "pid"
         and jax.default_backend() == "cpu"
         and args.batch * args.steps >= _SCALAR_WORK
@@ -350,7 +351,7 @@ def _run(args) -> int:
         progress = None
     start = time.perf_counter()
     try:
-        with _options.sweep_form(_auto_scalar(args, n, batched, ctrl_name)):
+        with _options.sweep_form(_auto_scalar(args, n, ctrl_name)):
             sweep = "scalar" if chain_module._scalar_sweep(system) else "stacked"
             traj = control.batch_rollout(
                 plant,
@@ -366,8 +367,9 @@ def _run(args) -> int:
                 batched=tuple(batched),
                 chunk=chunk,
                 progress=progress,
-                # one concrete plant per run: compiled in as constants (faster, shorter compiles)
-                constant_system="system" not in batched,
+                # the plant is concrete: what its batch shares (the geometry at least) is
+                # compiled in as constants (faster, shorter compiles)
+                constant_system=True,
             )
         traj = jax.tree_util.tree_map(np.asarray, traj)
     except ValueError as e:

@@ -73,10 +73,11 @@ def test_both_sweeps_give_the_same_trajectories_and_the_default_is_restored(tmp_
         np.testing.assert_allclose(runs["stacked"][key], runs["auto"][key], rtol=0, atol=1e-10)
 
 
-def test_auto_takes_scalars_for_a_long_run_of_a_fixed_longer_chain(tmp_path, monkeypatch):
-    # --sweep auto: scalars for a long PID run of a fixed chain of more than 3 joints on the CPU
-    # (compiled in, they compile about as fast as stacked and run 3x faster), stacked for a
-    # short run or a randomised plant. The threshold is lowered to keep the runs small.
+def test_auto_takes_scalars_for_a_long_run_of_a_longer_chain(tmp_path, monkeypatch):
+    # --sweep auto: scalars for a long PID run of a chain of more than 3 joints on the CPU
+    # (compiled in, they compile about as fast as stacked and run 3x faster; a randomised
+    # plant's geometry is compiled in too), stacked for a short run. The threshold is lowered
+    # to keep the runs small.
     from lagrax import simulate
     from lagrax.dynamics import chain
 
@@ -93,7 +94,7 @@ def test_auto_takes_scalars_for_a_long_run_of_a_fixed_longer_chain(tmp_path, mon
         assert cli.main(args) == 0
         assert chain.SCALAR_SWEEP is None
         forms[name] = json.loads((out / "summary.json").read_text())["config"]["sweep_resolved"]
-    assert forms == {"long": "scalar", "short": "stacked", "randomised": "stacked"}
+    assert forms == {"long": "scalar", "short": "stacked", "randomised": "scalar"}
 
 
 @pytest.mark.parametrize(

@@ -288,23 +288,46 @@ def test_a_constant_system_changes_no_result_and_compiles_once_per_value(pid, re
     batch_rollout(heavier, pid, ref, q0s, steps=50, constant_system=True)
     assert rollout_module._batch_rollout_jit._cache_size() == size + 2
 
-    with pytest.raises(ValueError, match="constant_system compiles one system"):
-        batch_rollout(
-            jax.vmap(with_payload, (None, 0))(arm, jnp.array([0.0, 1.0])),
-            pid,
-            ref,
-            q0s,
-            steps=5,
-            batched=("system", "q0"),
-            constant_system=True,
-        )
-
     def final(mass):
         traj = batch_rollout(with_payload(arm, mass), pid, ref, q0s, steps=5, constant_system=True)
         return traj.q[0, -1, 0]
 
     with pytest.raises(ValueError, match="constant_system needs a system with concrete"):
         jax.grad(final)(0.5)
+
+
+def test_a_batch_of_constant_systems_compiles_in_what_they_share(pid, ref):
+    # Plants that differ in their payload alone: geometry and gravity are compiled in, the
+    # masses, centres of mass and inertias stay batched arguments, so new payload values (or
+    # another batch size of the same kind) reuse the compiled program.
+    arm = planar_two_link()
+    q0s = jnp.array([[0.1, -0.2], [0.3, 0.0], [0.0, 0.1]])
+    args = dict(steps=50, batched=("system", "q0"))
+
+    def plants(masses):
+        return jax.vmap(with_payload, (None, 0))(arm, jnp.asarray(masses))
+
+    plain = batch_rollout(plants([0.0, 0.5, 2.0]), pid, ref, q0s, **args)
+    constant = batch_rollout(plants([0.0, 0.5, 2.0]), pid, ref, q0s, constant_system=True, **args)
+    leaves = zip(jax.tree_util.tree_leaves(plain), jax.tree_util.tree_leaves(constant), strict=True)
+    for a, b in leaves:
+        np.testing.assert_allclose(b, a, rtol=1e-12, atol=1e-14)
+    for i, mass in enumerate([0.0, 0.5, 2.0]):  # each rollout ran its own plant
+        single = rollout(with_payload(arm, mass), pid, ref, q0s[i], steps=50)
+        np.testing.assert_allclose(constant.q[i], single.q, rtol=1e-12, atol=1e-13)
+    wrapped = rollout_module._Constant(plants([0.0, 0.5, 2.0]), batched=True).tree()
+    assert wrapped.screw.shape == arm.screw.shape  # shared: compiled in, without a batch axis
+    assert wrapped.home.shape == arm.home.shape
+    assert wrapped.mass.shape == (3, 2)  # varies: a batched argument
+
+    size = rollout_module._batch_rollout_jit._cache_size()
+    other = batch_rollout(plants([1.0, 1.5, 0.2]), pid, ref, q0s, constant_system=True, **args)
+    assert rollout_module._batch_rollout_jit._cache_size() == size  # new payloads, same program
+    assert not np.allclose(other.q, constant.q)
+    batch_rollout(  # a batch in which every leaf is shared compiles them all in
+        plants([0.5, 0.5, 0.5]), pid, ref, q0s, constant_system=True, **args
+    )
+    assert rollout_module._batch_rollout_jit._cache_size() == size + 1
 
 
 def test_batch_over_systems_states_and_keys_equals_a_loop(ref):
