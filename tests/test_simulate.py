@@ -148,3 +148,11 @@ def test_tracking_metrics_of_a_known_response():
     np.testing.assert_allclose(m["rmse"], np.sqrt(np.mean(np.exp(-2 * t / tau_c))), rtol=1e-12)
     still = tracking_metrics(t, np.zeros_like(q), np.zeros_like(q), np.zeros((2000, 1)))
     assert np.isnan(still["overshoot"][0]) and np.isnan(still["rise_time"][0])
+    late = q.copy()
+    late[-1] = 2.0  # leaves the band at the last sample: never settles
+    batch = tracking_metrics(
+        t, np.stack([q, late]), np.stack([ref, ref]), np.full((2, 2000, 1), 3.0)
+    )
+    for metric, values in batch.items():  # a batch gives each rollout's metrics
+        np.testing.assert_array_equal(values[0], m[metric], err_msg=metric)
+    assert np.isnan(batch["settling_time"][1, 0]) and batch["overshoot"][1, 0] == 100.0
