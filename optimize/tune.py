@@ -639,6 +639,29 @@ def compile_evaluate(problem: Problem, chunk: int, *, fast_compile: bool = False
     fn.lower(_plant_compiled_in(problem), _gain_shapes(problem, chunk)).compile()
 
 
+def _evaluate_chunks(problem: Problem, gains_batch: dict, chunk: int, fast_compile: bool):
+    """`evaluate`'s compiled function over C gain sets (arrays (C, n)) in fixed chunks of
+    `chunk` (the last padded with copies of its last set, so every call reuses one program):
+    yields `(start, costs, scenario costs, trajectories)` of each chunk's real sets."""
+    fn = _evaluate_fast if fast_compile else _evaluate_jit
+    compiled_in = _plant_compiled_in(problem)
+    C = next(iter(gains_batch.values())).shape[0]
+    for start in range(0, C, chunk):
+        part = {k: v[start : start + chunk] for k, v in gains_batch.items()}
+        m = next(iter(part.values())).shape[0]
+        if m < chunk:
+            part = {
+                k: jnp.concatenate([v, jnp.repeat(v[-1:], chunk - m, 0)]) for k, v in part.items()
+            }
+        c, s, tr = fn(compiled_in, part)
+        yield (
+            start,
+            np.asarray(c)[:m],
+            np.asarray(s)[:m],
+            jax.tree_util.tree_map(lambda x, m=m: x[:m], tr),
+        )
+
+
 def evaluate(
     problem: Problem, gains_batch: dict, *, chunk: int | None = None, fast_compile: bool = False
 ) -> Evaluation:
@@ -663,20 +686,11 @@ def evaluate(
         )
     C = sizes.pop()
     chunk = C if chunk is None else int(chunk)
-    fn = _evaluate_fast if fast_compile else _evaluate_jit
-    compiled_in = _plant_compiled_in(problem)
     costs, scen, trajs = [], [], []
-    for start in range(0, C, chunk):
-        part = {k: v[start : start + chunk] for k, v in gains_batch.items()}
-        m = next(iter(part.values())).shape[0]
-        if m < chunk:
-            part = {
-                k: jnp.concatenate([v, jnp.repeat(v[-1:], chunk - m, 0)]) for k, v in part.items()
-            }
-        c, s, tr = fn(compiled_in, part)
-        costs.append(np.asarray(c)[:m])
-        scen.append(np.asarray(s)[:m])
-        trajs.append(jax.tree_util.tree_map(lambda x, m=m: x[:m], tr))
+    for _, c, s, tr in _evaluate_chunks(problem, gains_batch, chunk, fast_compile):
+        costs.append(c)
+        scen.append(s)
+        trajs.append(tr)
     traj = (
         trajs[0]
         if len(trajs) == 1
@@ -1480,19 +1494,12 @@ def random_search(
     }
     costs = np.empty(N)
     chunk = max(1, min(int(chunk), N))
-    fn = _evaluate_fast if fast_compile else _evaluate_jit
-    compiled_in = _plant_compiled_in(problem)
-    for start in range(0, N, chunk):
-        m = min(chunk, N - start)
-        part = {k: v[start : start + m] for k, v in samples.items()}
-        if m < chunk:
-            part = {
-                k: np.concatenate([v, np.repeat(v[-1:], chunk - m, 0)]) for k, v in part.items()
-            }
-        c, _, _ = fn(compiled_in, {k: jnp.asarray(v, problem.q0.dtype) for k, v in part.items()})
-        costs[start : start + m] = np.asarray(c)[:m]
+    drawn = {k: jnp.asarray(v, problem.q0.dtype) for k, v in samples.items()}
+    for start, c, _, _ in _evaluate_chunks(problem, drawn, chunk, fast_compile):
+        done = start + len(c)
+        costs[start:done] = c
         if callback is not None:
-            callback((start + m) * B, float(np.nanmin(costs[: start + m])))
+            callback(done * B, float(np.nanmin(costs[:done])))
     safe = np.where(np.isfinite(costs), costs, np.inf)
     i = int(np.argmin(safe))
     gains = {k: np.asarray(v, np.float64) for k, v in problem.controller.gains.items()}
