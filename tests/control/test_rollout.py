@@ -129,6 +129,29 @@ def test_unstable_gains_are_flagged_exactly_and_the_rest_are_right(pid, ref):
         np.testing.assert_allclose(batch.q[i], single.q, rtol=1e-13, atol=1e-13)
 
 
+def test_a_batch_written_in_blocks_equals_single_rollouts_diverged_ones_too(pid, ref):
+    # On the CPU a batch's outputs are written in blocks of cycles (`_block`); one rollout,
+    # and any horizon without a divisor among the blocks, runs the plain scan. Both ways, and
+    # in chunks (pieces of 128, 128 and 44 cycles, so blocks of 8 and 4), with divergences.
+    kd = jnp.array([KD, [120.0, 3000.0], [60.0, 12.0], [1200.0, 2400.0]])
+    pids = broadcast_batch(pid, 4).replace(kd=kd)
+    cfg = rollout_module._config(pids, None, STEPS, "euler", 1, None, 1e4, 1)
+    assert jax.default_backend() != "cpu" or rollout_module._block(cfg, STEPS) == 10
+    assert rollout_module._block(cfg, 293) is None  # a prime: the plain scan
+    for steps, chunk in ((STEPS, None), (STEPS, 128), (293, None)):
+        batch = batch_rollout(
+            CHEAP, pids, ref, jnp.zeros(2), steps=steps, batched=("controller",), chunk=chunk
+        )
+        np.testing.assert_array_equal(batch.diverged, [False, True, False, True])
+        for i in range(4):
+            single = rollout(CHEAP, pid.replace(kd=kd[i]), ref, jnp.zeros(2), steps=steps)
+            assert int(batch.diverged_step[i]) == int(single.diverged_step)
+            for name in ("q", "qd", "tau", "q_ref", "qd_ref", "t"):
+                np.testing.assert_allclose(
+                    getattr(batch, name)[i], getattr(single, name), rtol=1e-13, atol=1e-13
+                )
+
+
 @pytest.mark.parametrize("bound", [0.2, 0.45])
 def test_the_bound_flags_the_first_state_beyond_it(pid, ref, bound):
     # The loop's acceptance test (component by component, not a reduction) against the same
