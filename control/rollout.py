@@ -224,18 +224,10 @@ def _init_carry(controller, q0, qd0, key) -> _Carry:
     return _Carry(q0, qd0, state, jnp.zeros((), bool), jnp.full((), -1, jnp.int32))
 
 
-def _advance(
-    system, controller, reference, carry: _Carry, k0, cfg: _Config, steps: int, block=None
-):
-    """`steps` cycles from cycle index k0: `(carry, (tau, q, qd))` with the raw outputs stacked:
-    tau (steps, n), q and qd (steps + 1, n), the states at the start of each cycle and the one
-    after the last (`_held` masks what follows a divergence).
-
-    `block` (a divisor of steps, without `checkpoint`): run the cycles in blocks of `block`,
-    each block's outputs written into preallocated buffers. Under `vmap` the buffers have the
-    batch axis first, so a block's (block, B, n) outputs are transposed into the (B, T, n)
-    result while they are in cache, instead of the whole (T, B, n) stack after the loop (on
-    the CPU a transpose with n innermost is 2-3x slower than a copy; see `_BLOCKS`)."""
+def _advance(system, controller, reference, carry: _Carry, k0, cfg: _Config, steps: int):
+    """`steps` cycles from cycle index k0: `(carry, (tau, q, qd))` with the raw per-step
+    outputs stacked (q and qd at the start of each step; the state after the last one is the
+    carry's; `_trajectory` masks what follows a divergence)."""
     dtype = carry.q.dtype
     dt = cfg.dt
 
@@ -266,38 +258,10 @@ def _advance(
         ds = jnp.where(~carry.diverged & ~ok, (k + 1).astype(jnp.int32), carry.diverged_step)
         return _Carry(q_next, qd_next, cs, bad, ds), (tau, carry.q, carry.qd)
 
-    def with_last(carry, ys):
-        # The states at the start of each cycle, then the last one. (Not q0 from outside the
-        # loop: reusing the loop's initial value after it measured +35% on a batched rollout.)
-        tau, q, qd = ys
-        return carry, (
-            tau,
-            jnp.concatenate([q, carry.q[None]]),
-            jnp.concatenate([qd, carry.qd[None]]),
-        )
-
-    if block is not None:
-
-        def run_block(state, j):
-            carry, bufs = state
-            carry, ys = jax.lax.scan(
-                step, carry, k0 + j * block + jnp.arange(block, dtype=jnp.int32), unroll=cfg.unroll
-            )
-            bufs = tuple(
-                jax.lax.dynamic_update_slice(b, y, (j * block, jnp.int32(0)))
-                for b, y in zip(bufs, ys, strict=True)
-            )
-            return (carry, bufs), None
-
-        n = carry.q.shape[0]
-        bufs = tuple(jnp.zeros((rows, n), dtype) for rows in (steps, steps + 1, steps + 1))
-        blocks = jnp.arange(steps // block, dtype=jnp.int32)
-        (carry, (tau, q, qd)), _ = jax.lax.scan(run_block, (carry, bufs), blocks)
-        return carry, (tau, q.at[steps].set(carry.q), qd.at[steps].set(carry.qd))
     ks = k0 + jnp.arange(steps, dtype=jnp.int32)
     c = cfg.checkpoint
     if c is None or c >= steps:
-        return with_last(*jax.lax.scan(step, carry, ks, unroll=cfg.unroll))
+        return jax.lax.scan(step, carry, ks, unroll=cfg.unroll)
 
     # Chunks of c steps, each rematerialised in the backward pass: the outer scan stores one
     # carry per chunk, the inner scan's residuals live only while its chunk is differentiated.
@@ -311,37 +275,26 @@ def _advance(
     if rem:
         carry, ys_rem = chunk(carry, ks[n_chunks * c :])
         ys = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), ys, ys_rem)
-    return with_last(carry, ys)
-
-
-def _frozen(carry: _Carry, ys, steps: int):
-    """One rollout's outputs after a divergence at state k* (= diverged_step) replaced: q and
-    qd hold q[k* - 1], tau is zero."""
-    tau, q, qd = ys
-    ds = carry.diverged_step
-    valid = (ds < 0) | (jnp.arange(steps + 1) < ds)
-    last = jnp.where(ds < 0, steps, ds - 1)
-    q = jnp.where(valid[:, None], q, q[last])
-    qd = jnp.where(valid[:, None], qd, qd[last])
-    return jnp.where(valid[1:, None], tau, jnp.zeros_like(tau)), q, qd
-
-
-def _held(carry: _Carry, ys, steps: int, batched: bool):
-    """`_frozen` over one rollout or a batch (`batched`), behind a `lax.cond`: a batch in which
-    nothing diverged skips the pass over its outputs (on the CPU a tenth of a two-link
-    rollout's time). Under a user's vmap the cond becomes a select: the same values."""
-    freeze = jax.vmap(_frozen, (0, 0, None)) if batched else _frozen
-    return jax.lax.cond(
-        jnp.any(carry.diverged), lambda: freeze(carry, ys, steps), lambda: tuple(ys)
-    )
+    return carry, ys
 
 
 def _trajectory(reference, carry: _Carry, ys, cfg: _Config) -> Trajectory:
-    """One rollout's `Trajectory` from its `_held` outputs."""
     tau, q, qd = ys
+    # The states at the start of each cycle, then the last one. (Not q0 from outside the
+    # loop: reusing the loop's initial value after it measured +35% on a batched rollout.)
+    q = jnp.concatenate([q, carry.q[None]])
+    qd = jnp.concatenate([qd, carry.qd[None]])
+    # After a divergence at state k* (= diverged_step): hold q[k* - 1], record zero torque.
+    ds = carry.diverged_step
+    k = jnp.arange(cfg.steps + 1)
+    valid = (ds < 0) | (k < ds)
+    last = jnp.where(ds < 0, cfg.steps, ds - 1)
+    q = jnp.where(valid[:, None], q, q[last])
+    qd = jnp.where(valid[:, None], qd, qd[last])
+    tau = jnp.where(valid[1:, None], tau, jnp.zeros_like(tau))
     # The reference samples, outside the loop (at the same times k dt as inside it): writing
     # them from the loop body cost ~10% of a batched rollout.
-    t = jnp.arange(cfg.steps + 1).astype(jnp.int32).astype(carry.q.dtype) * cfg.dt
+    t = k.astype(jnp.int32).astype(carry.q.dtype) * cfg.dt
     ref = jax.vmap(reference)(t)
     return Trajectory(
         t=t,
@@ -351,14 +304,14 @@ def _trajectory(reference, carry: _Carry, ys, cfg: _Config) -> Trajectory:
         q_ref=ref.q,
         qd_ref=ref.qd,
         diverged=carry.diverged,
-        diverged_step=carry.diverged_step,
+        diverged_step=ds,
     )
 
 
 def _rollout(system, controller, reference, q0, qd0, key, cfg: _Config) -> Trajectory:
     carry = _init_carry(controller, q0, qd0, key)
     carry, ys = _advance(system, controller, reference, carry, 0, cfg, cfg.steps)
-    return _trajectory(reference, carry, _held(carry, ys, cfg.steps, batched=False), cfg)
+    return _trajectory(reference, carry, ys, cfg)
 
 
 _rollout_jit = jax.jit(_rollout, static_argnames=("cfg",))
@@ -480,28 +433,9 @@ def _batch_carry(controller, q0, qd0, key, *, axes, size: int) -> _Carry:
     return jax.vmap(_init_carry, in_axes=init_axes)(controller, q0, qd0, key)
 
 
-# Block lengths for `_advance`'s outputs in a batch on the CPU, in order of preference: the
-# first that divides the horizon. 2-core CPU, float32, 1,000 cycles, the whole `Trajectory`
-# returned: in a prototype, blocks of 4-10 cycles beat 20 and 100 (no gain); as built, with
-# `_held`, against the stack transposed after the loop, the two-link arm ran 1.24x faster at
-# B = 16384 and 1.19x at B = 1024, the 6-joint arm in scalars with `constant_system=True`
-# 1.13x at B = 16384 and as fast at B = 1024, stacked as fast; the same values to the bit
-# (benchmarks/RESULTS-rollout.md, "Session 13"). On a GPU the transpose is cheap and every
-# iteration of the nested loop costs launches: no blocks there.
-_BLOCKS = (8, 10, 6, 5, 4, 9, 7)
-
-
-def _block(cfg: _Config, steps: int) -> int | None:
-    if cfg.checkpoint is not None or jax.default_backend() != "cpu":
-        return None
-    return next((b for b in _BLOCKS if steps % b == 0 and b < steps), None)
-
-
 def _batch_cycles(system, controller, reference, carry, k0, *, cfg, steps, axes):
-    block = _block(cfg, steps)
-
     def fn(system, controller, reference, carry):
-        return _advance(_value(system), controller, reference, carry, k0, cfg, steps, block)
+        return _advance(_value(system), controller, reference, carry, k0, cfg, steps)
 
     return jax.vmap(fn, in_axes=(axes[0], axes[1], axes[2], 0))(
         system, controller, reference, carry
@@ -512,7 +446,6 @@ def _batch_trajectory(reference, carry, ys, *, cfg, axes):
     def fn(reference, carry, ys):
         return _trajectory(reference, carry, ys, cfg)
 
-    ys = _held(carry, ys, cfg.steps, batched=True)
     return jax.vmap(fn, in_axes=(axes[2], 0, 0))(reference, carry, ys)
 
 
@@ -738,13 +671,7 @@ def batch_rollout(
             done += n
             if progress is not None:
                 progress(done)
-        # Each piece's last states are the next one's first: keep them once.
-        tau = jnp.concatenate([p[0] for p in pieces], axis=1)
-        q, qd = (
-            jnp.concatenate([p[i][:, :-1] for p in pieces[:-1]] + [pieces[-1][i]], axis=1)
-            for i in (1, 2)
-        )
-        ys = (tau, q, qd)
+        ys = jax.tree_util.tree_map(lambda *p: jnp.concatenate(p, axis=1), *pieces)
         traj = _batch_finish(reference_, carry, ys, cfg=cfg, axes=axes)
     if pad:
         traj = jax.tree_util.tree_map(lambda x: x[:B], traj)

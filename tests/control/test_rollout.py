@@ -129,22 +129,18 @@ def test_unstable_gains_are_flagged_exactly_and_the_rest_are_right(pid, ref):
         np.testing.assert_allclose(batch.q[i], single.q, rtol=1e-13, atol=1e-13)
 
 
-def test_a_batch_written_in_blocks_equals_single_rollouts_diverged_ones_too(pid, ref):
-    # On the CPU a batch's outputs are written in blocks of cycles (`_block`); one rollout,
-    # and any horizon without a divisor among the blocks, runs the plain scan. Both ways, and
-    # in chunks (pieces of 128, 128 and 44 cycles, so blocks of 8 and 4), with divergences.
+def test_a_batch_equals_single_rollouts_diverged_ones_too_in_chunks_or_not(pid, ref):
+    # Every field of every member, the diverged ones' frozen tails included, whole or in
+    # chunks (pieces of 128, 128 and 44 cycles), against one rollout at a time.
     kd = jnp.array([KD, [120.0, 3000.0], [60.0, 12.0], [1200.0, 2400.0]])
     pids = broadcast_batch(pid, 4).replace(kd=kd)
-    cfg = rollout_module._config(pids, None, STEPS, "euler", 1, None, 1e4, 1)
-    assert jax.default_backend() != "cpu" or rollout_module._block(cfg, STEPS) == 10
-    assert rollout_module._block(cfg, 293) is None  # a prime: the plain scan
-    for steps, chunk in ((STEPS, None), (STEPS, 128), (293, None)):
+    for chunk in (None, 128):
         batch = batch_rollout(
-            CHEAP, pids, ref, jnp.zeros(2), steps=steps, batched=("controller",), chunk=chunk
+            CHEAP, pids, ref, jnp.zeros(2), steps=STEPS, batched=("controller",), chunk=chunk
         )
         np.testing.assert_array_equal(batch.diverged, [False, True, False, True])
         for i in range(4):
-            single = rollout(CHEAP, pid.replace(kd=kd[i]), ref, jnp.zeros(2), steps=steps)
+            single = rollout(CHEAP, pid.replace(kd=kd[i]), ref, jnp.zeros(2), steps=STEPS)
             assert int(batch.diverged_step[i]) == int(single.diverged_step)
             for name in ("q", "qd", "tau", "q_ref", "qd_ref", "t"):
                 np.testing.assert_allclose(
