@@ -123,28 +123,18 @@ def test_unstable_gains_are_flagged_exactly_and_the_rest_are_right(pid, ref):
         batch.q[1, k:], np.broadcast_to(batch.q[1, k - 1], batch.q[1, k:].shape)
     )
     np.testing.assert_array_equal(batch.tau[1, k - 1 :], 0.0)
-    # vmap equals a loop for the stable ones
-    for i in (0, 2):
+    # vmap equals a loop, every field of every member (the frozen tails too), and so does the
+    # batch run in chunks (pieces of 128, 128 and 44 cycles)
+    chunked = batch_rollout(
+        CHEAP, pids, ref, jnp.zeros(2), steps=STEPS, batched=("controller",), chunk=128
+    )
+    for i in range(4):
         single = rollout(CHEAP, pid.replace(kd=kd[i]), ref, jnp.zeros(2), steps=STEPS)
-        np.testing.assert_allclose(batch.q[i], single.q, rtol=1e-13, atol=1e-13)
-
-
-def test_a_batch_equals_single_rollouts_diverged_ones_too_in_chunks_or_not(pid, ref):
-    # Every field of every member, the diverged ones' frozen tails included, whole or in
-    # chunks (pieces of 128, 128 and 44 cycles), against one rollout at a time.
-    kd = jnp.array([KD, [120.0, 3000.0], [60.0, 12.0], [1200.0, 2400.0]])
-    pids = broadcast_batch(pid, 4).replace(kd=kd)
-    for chunk in (None, 128):
-        batch = batch_rollout(
-            CHEAP, pids, ref, jnp.zeros(2), steps=STEPS, batched=("controller",), chunk=chunk
-        )
-        np.testing.assert_array_equal(batch.diverged, [False, True, False, True])
-        for i in range(4):
-            single = rollout(CHEAP, pid.replace(kd=kd[i]), ref, jnp.zeros(2), steps=STEPS)
-            assert int(batch.diverged_step[i]) == int(single.diverged_step)
-            for name in ("q", "qd", "tau", "q_ref", "qd_ref", "t"):
+        for b in (batch, chunked):
+            assert int(b.diverged_step[i]) == int(single.diverged_step)
+            for name in ("t", "q", "qd", "tau", "q_ref", "qd_ref", "diverged"):
                 np.testing.assert_allclose(
-                    getattr(batch, name)[i], getattr(single, name), rtol=1e-13, atol=1e-13
+                    getattr(b, name)[i], getattr(single, name), rtol=1e-13, atol=1e-13
                 )
 
 
