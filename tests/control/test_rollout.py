@@ -131,11 +131,12 @@ def test_unstable_gains_are_flagged_exactly_and_the_rest_are_right(pid, ref):
     for i in range(4):
         single = rollout(CHEAP, pid.replace(kd=kd[i]), ref, jnp.zeros(2), steps=STEPS)
         for b in (batch, chunked):
-            assert int(b.diverged_step[i]) == int(single.diverged_step)
-            for name in ("t", "q", "qd", "tau", "q_ref", "qd_ref", "diverged"):
-                np.testing.assert_allclose(
-                    getattr(b, name)[i], getattr(single, name), rtol=1e-13, atol=1e-13
-                )
+            member = jax.tree_util.tree_map(lambda x, i=i: x[i], b)
+            leaves = zip(
+                jax.tree_util.tree_leaves(member), jax.tree_util.tree_leaves(single), strict=True
+            )
+            for a, s in leaves:
+                np.testing.assert_allclose(a, s, rtol=1e-13, atol=1e-13)
 
 
 @pytest.mark.parametrize("bound", [0.2, 0.45])
