@@ -32,6 +32,18 @@ REFERENCES = "step:Q | cubic:Q[:T] | quintic:Q[:T] | minjerk:Q[:T] | sine:A[:F[:
 RANDOMIZE = "payload=LO:HI (kg at the tip), mass=F (link masses x U(1-F, 1+F)), q0=D (+- D rad)"
 GAIN_UNITS = {"kp": "N m/rad", "ki": "N m/(rad s)", "kd": "N m s/rad"}
 
+
+def _seed(text: str) -> int:
+    """--seed's type: a non-negative integer (what NumPy's and JAX's generators take)."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = -1
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}")
+    return value
+
+
 _SPECS: dict[str, dict] = {
     "system": dict(
         default="two-link",
@@ -56,7 +68,7 @@ _SPECS: dict[str, dict] = {
     "reference": dict(),
     "batch": dict(type=int),
     "randomize": dict(action="append", default=[], metavar="KEY=SPEC"),
-    "seed": dict(type=int, default=0),
+    "seed": dict(type=_seed, default=0),
     "steps": dict(type=int),
     "dt": dict(type=float, default=1e-3, help="control cycle, s (default 0.001)"),
     "substeps": dict(type=int, default=1, help="physics steps per cycle (default 1)"),
@@ -150,15 +162,18 @@ def floats(text: str, option: str) -> list[float]:
     return values
 
 
-def per_joint(text: str | None, option: str, n: int, default=None) -> np.ndarray | None:
-    """A comma list of 1 or n numbers as an (n,) array (`default` if `text` is None)."""
+def per_joint(
+    text: str | None, option: str, n: int, default=None, *, what: str = "one per joint"
+) -> np.ndarray | None:
+    """A comma list of 1 or n numbers (`what` they are) as an (n,) array (`default` if `text`
+    is None)."""
     if text is None:
         return default
     values = floats(text, option)
     if len(values) == 1:
         values = values * n
     if len(values) != n:
-        raise UsageError(f"{option}: expected 1 or {n} values (one per joint), got {len(values)}")
+        raise UsageError(f"{option}: expected 1 or {n} values ({what}), got {len(values)}")
     return np.asarray(values)
 
 

@@ -92,7 +92,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--amplitude", type=float, default=1.0, help="excitation swing per joint, rad")
     g.add_argument("--kp", type=float, default=50.0, help="MJX tracking loop kp (default 50)")
     g.add_argument("--kd", type=float, default=5.0, help="MJX tracking loop kd (default 5)")
-    g.add_argument("--seed", type=int, default=0, help="seed of the excitation and noise")
+    _options.add(g, "seed", help="seed of the excitation and noise")
     g = parser.add_argument_group("identification")
     g.add_argument("--method", choices=_METHODS, default="both", help="(default both)")
     g.add_argument("--iters", type=int, default=200, help="consistent-fit L-BFGS iterations")
@@ -133,6 +133,7 @@ def _check(args) -> None:
         raise UsageError(f"--holdout must be a fraction between 0 and 1, got {args.holdout}")
     if args.window < 5 or args.window % 2 == 0:
         raise UsageError(f"--window must be an odd number >= 5, got {args.window}")
+    _payload_offset(args)
     if args.data is not None and args.simulate:
         raise UsageError("give a data file or --simulate, not both")
     if args.data is not None and not pathlib.Path(args.data).is_file():
@@ -144,6 +145,11 @@ def _check(args) -> None:
             f"--duration {args.duration} s at --dt {args.dt} s gives {steps} samples; need at "
             f"least {need}"
         )
+
+
+def _payload_offset(args) -> np.ndarray:
+    """--payload-at: the hidden payload's position (3,) in the last link's frame."""
+    return per_joint(args.payload_at, "--payload-at", 3, np.zeros(3), what="X,Y,Z")
 
 
 def run(args) -> int:
@@ -259,7 +265,7 @@ def _run(args) -> int:
         t0 = time.perf_counter()
         true = None
         if simulated:
-            offset = per_joint(args.payload_at, "--payload-at", 3, np.zeros(3))
+            offset = _payload_offset(args)
             true = with_payload(nominal, args.payload, jnp.asarray(offset, jnp.float64))
             true = _with_hidden_friction(args, true)
             train, held = _simulated(args, nominal, true, stage)
@@ -416,7 +422,7 @@ def _summary(args, system_name, nominal, ident, results, physical, nmse, base_er
     if pi_true is not None:
         summary["truth"] = {
             "payload_kg": args.payload,
-            "payload_at_m": per_joint(args.payload_at, "--payload-at", 3, np.zeros(3)).tolist(),
+            "payload_at_m": _payload_offset(args).tolist(),
             "links": _per_link(pi_true, names, args.friction),
             "base": dict(zip(base_names, (K @ pi_true).tolist(), strict=True)),
         }

@@ -73,7 +73,7 @@ def test_data_file(tmp_path):
         (["--holdout", "1.5"], "--holdout must be a fraction between 0 and 1"),
         (["--window", "20"], "--window must be an odd number >= 5"),
         (["--iters", "0"], "--iters must be >= 1"),
-        (["--payload-at", "1,2"], "--payload-at: expected 1 or 3 values"),
+        (["--payload-at", "1,2"], "--payload-at: expected 1 or 3 values (X,Y,Z), got 2"),
         (["--duration", "0.01"], "gives 10 samples; need at least 16"),
         (["--duration", "0.1", "--noise", "1e-3"], "gives 100 samples; need at least 111"),
         (["--system", "no_such_arm"], "--system: 'no_such_arm' is not two-link, a shipped model"),

@@ -120,6 +120,15 @@ def test_bad_options_exit_2_with_one_clear_line(args, message, tmp_path, capsys)
     assert "Traceback" not in err and len(err.strip().splitlines()) == 1
 
 
+@pytest.mark.parametrize("command", ["simulate", "autotune", "identify"])
+def test_a_negative_seed_is_refused_by_every_command(command, capsys):
+    with pytest.raises(SystemExit) as e:
+        cli.main([command, "--seed", "-1"])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "Traceback" not in err
+    assert "argument --seed: expected a non-negative integer, got '-1'" in err, err
+
+
 def test_a_cache_dir_that_cannot_be_made_exits_2(tmp_path, capsys):
     (tmp_path / "file").write_text("")
     code = cli.main(["simulate", "--cache-dir", str(tmp_path / "file" / "cache"), *STEPS])
