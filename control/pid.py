@@ -48,6 +48,14 @@ __all__ = ["PID", "PIDState", "make_pid", "LIMITS", "ANTI_WINDUP", "VELOCITY_SOU
 LIMITS = ("clip", "tanh")
 ANTI_WINDUP = (None, "conditional", "back-calculation")
 VELOCITY_SOURCES = ("finite-difference", "measured")
+# The optional per-joint numbers: the torque limit (> 0) and the others (>= 0).
+_OPTIONS = (
+    "torque_limit",
+    "back_calculation_gain",
+    "derivative_filter",
+    "noise_std",
+    "velocity_noise_std",
+)
 
 
 @functools.partial(
@@ -201,14 +209,8 @@ class PID:
             raise ValueError(f"PID.max_delay must be an int >= 0 (cycles), got {self.max_delay!r}")
         for name in ("kp", "ki", "kd"):
             _check_gain(getattr(self, name), name, n)
-        for name in (
-            "torque_limit",
-            "back_calculation_gain",
-            "derivative_filter",
-            "noise_std",
-            "velocity_noise_std",
-        ):
-            _check_option(getattr(self, name), name, n, positive=name == "torque_limit")
+        for name in _OPTIONS:
+            _check_option(getattr(self, name), name, n)
         if self.anti_windup is not None and self.torque_limit is None:
             raise ValueError(
                 f"PID.anti_windup={self.anti_windup!r} needs a torque_limit (windup happens only "
@@ -218,25 +220,46 @@ class PID:
             raise ValueError(
                 "PID.back_calculation_gain is only used with anti_windup='back-calculation'"
             )
-        if self.delay is not None:
-            d = jnp.asarray(self.delay)
-            if d.shape != ():
-                raise ValueError(
-                    f"PID.delay must be a scalar number of cycles, got shape {d.shape}"
-                )
-            if _concrete(d):
-                dv = float(d)
-                if dv != round(dv) or not 0 <= dv <= self.max_delay:
-                    raise ValueError(
-                        "PID.delay must be a whole number of cycles in "
-                        f"[0, max_delay={self.max_delay}], got {dv} (make_pid sets max_delay "
-                        "from the delay)"
-                    )
+        if self.delay is not None and jnp.shape(self.delay) != ():
+            raise ValueError(
+                f"PID.delay must be a scalar number of cycles, got shape {jnp.shape(self.delay)}"
+            )
         if self.feedforward is not None and not hasattr(self.feedforward, "torque"):
             raise ValueError(
                 "PID.feedforward must have a torque(t, q, qd, ref) method (GravityCompensation, "
                 f"ComputedTorque), got {type(self.feedforward).__name__}"
             )
+        self._check_values()
+
+    def _check_values(self) -> None:
+        """The checks of the numbers, on the concrete fields, whatever their shapes (so also a
+        batch of controllers before it is traced): finite gains, positive torque limits,
+        non-negative options, a whole delay within the buffer."""
+        for name in ("kp", "ki", "kd"):
+            K = getattr(self, name)
+            bad = ~np.isfinite(np.asarray(K)) if _concrete(K) else False
+            if np.any(bad):
+                at = tuple(int(i) for i in np.argwhere(bad)[0])
+                raise ValueError(f"PID.{name} has non-finite entries (the first at {at}): {K}")
+        for name in _OPTIONS:
+            x = getattr(self, name)
+            if x is None or not _concrete(x):
+                continue
+            x = np.asarray(x, dtype=np.float64)
+            if name == "torque_limit" and not np.all(x > 0):
+                raise ValueError(
+                    f"PID.torque_limit must be positive (use None for no limit), got {x}"
+                )
+            if name != "torque_limit" and not np.all(x >= 0):
+                raise ValueError(f"PID.{name} must be >= 0, got {x}")
+        if self.delay is not None and _concrete(self.delay):
+            d = np.asarray(self.delay, np.float64)
+            if not np.all((d == np.round(d)) & (d >= 0) & (d <= self.max_delay)):
+                raise ValueError(
+                    "PID.delay must be a whole number of cycles in "
+                    f"[0, max_delay={self.max_delay}], got {d} (make_pid sets max_delay "
+                    "from the delay)"
+                )
 
     def init(self, q0, qd0=None, *, key=None) -> PIDState:
         """The state before the first cycle: zero integral, the first reading as `q_prev` (the
@@ -402,11 +425,9 @@ def _check_gain(K, name: str, n: int) -> None:
         raise ValueError(
             f"PID.{name} must be floating (gains are tuned by gradient), got {jnp.result_type(K)}"
         )
-    if _concrete(K) and not np.all(np.isfinite(np.asarray(K))):
-        raise ValueError(f"PID.{name} has non-finite entries: {K}")
 
 
-def _check_option(x, name: str, n: int, *, positive: bool = False) -> None:
+def _check_option(x, name: str, n: int) -> None:
     if x is None:
         return
     shape = jnp.shape(x)
@@ -414,12 +435,6 @@ def _check_option(x, name: str, n: int, *, positive: bool = False) -> None:
         raise ValueError(
             f"PID.{name} must be a scalar or a per-joint vector ({n},), got shape {shape}"
         )
-    if _concrete(x):
-        x = np.asarray(x, dtype=np.float64)
-        if positive and not np.all(x > 0):
-            raise ValueError(f"PID.{name} must be positive (use None for no limit), got {x}")
-        if not positive and not np.all(x >= 0):
-            raise ValueError(f"PID.{name} must be >= 0, got {x}")
 
 
 def make_pid(
@@ -500,4 +515,5 @@ def make_pid(
         pid._check(n_dof)
     else:
         _check_dt(pid.dt)
+        pid._check_values()
     return pid

@@ -95,12 +95,25 @@ def _polynomial(coeffs, sigma, inside, duration):
     return ReferenceValue(q, qd, qdd)
 
 
+def _check_positive(duration, name: str = "duration") -> None:
+    """A concrete duration (any shape: also a batch of them) must be > 0; a traced one passes.
+    numpy, not jnp: inside a trace a jnp comparison of even a constant is staged out."""
+    if not isinstance(duration, jax.core.Tracer) and not np.all(np.asarray(duration) > 0):
+        raise ValueError(f"{name} must be positive (seconds), got {np.asarray(duration)}")
+
+
 def _check_duration(duration):
     duration = _scalar(duration, "duration")
-    # numpy, not jnp: inside a trace a jnp comparison of even a constant is staged out
-    if not isinstance(duration, jax.core.Tracer) and not np.asarray(duration) > 0:
-        raise ValueError(f"duration must be positive (seconds), got {float(duration)}")
+    _check_positive(duration)
     return duration
+
+
+class _PointToPoint:
+    """What the point-to-point references share: the check of their durations before a
+    rollout traces them (`_check_values`, batched or not)."""
+
+    def _check_values(self) -> None:
+        _check_positive(self.duration, f"{type(self).__name__}.duration")
 
 
 @functools.partial(
@@ -148,7 +161,7 @@ class Step:
     meta_fields=[],
 )
 @dataclasses.dataclass(frozen=True)
-class Cubic:
+class Cubic(_PointToPoint):
     """Cubic point-to-point from `q0` at `t0` to `q1` at `t0 + duration`.
 
     With $\\sigma = (t - t_0)/T$, $\\Delta = q_1 - q_0$ and boundary velocities $v_0, v_1$
@@ -189,7 +202,7 @@ class Cubic:
     meta_fields=[],
 )
 @dataclasses.dataclass(frozen=True)
-class Quintic:
+class Quintic(_PointToPoint):
     """Quintic point-to-point with boundary positions, velocities and accelerations.
 
     In $\\sigma = (t - t_0)/T$ with $V_i = T \\dot q_i$, $A_i = T^2 \\ddot q_i$,
@@ -246,7 +259,7 @@ class Quintic:
     jax.tree_util.register_dataclass, data_fields=["q0", "q1", "duration", "t0"], meta_fields=[]
 )
 @dataclasses.dataclass(frozen=True)
-class MinimumJerk:
+class MinimumJerk(_PointToPoint):
     """Minimum-jerk rest-to-rest motion: $q = q_0 + (q_1 - q_0)(10\\sigma^3 - 15\\sigma^4 +
     6\\sigma^5)$, $\\sigma = (t - t_0)/T$ (the `Quintic` with zero boundary velocities and
     accelerations; it minimises $\\int_0^T |\\dddot q|^2 dt$ among rest-to-rest motions).

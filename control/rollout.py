@@ -190,16 +190,42 @@ def _initial_state(system, controller, reference, q0, qd0):
         if qd0 is None
         else jnp.asarray(qd0)
     )
-    if qd0.shape != q0.shape:
-        raise ValueError(f"qd0 must have the shape of q0 {q0.shape}, got {qd0.shape}")
     n = getattr(system, "n_dof", None)
     if n is not None and q0.shape != (n,):
         raise ValueError(f"q0 must have shape ({n},) for this {n}-DoF system, got {q0.shape}")
+    if qd0.shape != q0.shape:
+        raise ValueError(f"qd0 must have the shape of q0 {q0.shape}, got {qd0.shape}")
     leaves = _floating_leaves(system, controller, reference)
     dtype = jnp.result_type(
         *[x for x in (q0, qd0) if jnp.issubdtype(x.dtype, jnp.floating)], *leaves, float
     )
+    value = jax.eval_shape(reference, jnp.zeros((), dtype))
+    shapes = tuple(jnp.shape(x) for x in (value.q, value.qd, value.qdd))
+    if any(shape != q0.shape for shape in shapes):
+        raise ValueError(
+            f"the reference gives q, qd, qdd of shapes {shapes}; the system has "
+            f"{q0.shape[0]} joints, so each must be {q0.shape}"
+        )
     return q0.astype(dtype), qd0.astype(dtype)
+
+
+def _check_values(controller, reference, q0, qd0) -> None:
+    """The concrete numbers of the inputs, checked before they are traced (where a NaN gain
+    or a zero duration would pass unseen), batched or not: the controller's and the
+    reference's own `_check_values` (PID gains and limits, point-to-point durations), and a
+    finite initial state."""
+    for obj in (controller, reference):
+        check = getattr(obj, "_check_values", None)
+        if check is not None:
+            check()
+    for name, x in (("q0", q0), ("qd0", qd0)):
+        if x is None or isinstance(x, jax.core.Tracer):
+            continue
+        x = np.asarray(x)
+        bad = ~np.isfinite(x) if jnp.issubdtype(x.dtype, jnp.floating) else False
+        if np.any(bad):
+            at = tuple(int(i) for i in np.argwhere(bad)[0])
+            raise ValueError(f"{name} has non-finite entries (the first at {at}): {x}")
 
 
 # ------------------------------------------------------------------------------------------
@@ -361,7 +387,9 @@ def rollout(
 
     Raises:
         ValueError: on inconsistent static settings (dt, steps, integrator, ...), shapes that
-            do not match the system, or a controller option error.
+            do not match the system (q0, qd0, the reference's), a controller option error, or
+            concrete numbers that cannot be simulated (a non-finite gain or initial state, a
+            non-positive torque limit or duration).
 
     Example:
         >>> import jax.numpy as jnp
@@ -377,6 +405,7 @@ def rollout(
     """
     cfg = _config(controller, dt, steps, integrator, substeps, checkpoint, bound, unroll)
     reference = as_reference(reference)
+    _check_values(controller, reference, q0, qd0)
     q0, qd0 = _initial_state(system, controller, reference, q0, qd0)
     return _rollout_jit(system, controller, reference, q0, qd0, key, cfg=cfg)
 
@@ -621,6 +650,7 @@ def batch_rollout(
         "key": key,
     }
     B = _batch_size(args, names)
+    _check_values(controller, reference, q0, qd0)
 
     # Dtype and shape checks on one element (cheap, unbatched), then cast the batch alike.
     one = {

@@ -463,6 +463,11 @@ def planar_two_link(m1=1.0, m2=1.0, l1=1.0, l2=1.0, g=9.81, *, dtype=None) -> Ch
     """
     dtype = _default_dtype(dtype)
     m1, m2, l1, l2, g = (jnp.asarray(x, dtype=dtype) for x in (m1, m2, l1, l2, g))
+    if _is_concrete(l1, l2) and not (np.all(l1 > 0) and np.all(l2 > 0)):
+        raise ValueError(
+            f"planar_two_link needs positive link lengths, got l1={l1} and l2={l2} (a point "
+            "mass on a link of length 0 sits on its joint's axis and makes M singular)"
+        )
     zero, one = jnp.zeros((), dtype), jnp.ones((), dtype)
     screw = jnp.stack(
         [

@@ -256,6 +256,13 @@ def test_errors():
         make_pid(1.0, 1.0, 1.0, dt=DT, limit="soft").init(q0)
     with pytest.raises(ValueError, match="torque_limit must be positive"):
         make_pid(1.0, 1.0, 1.0, dt=DT, torque_limit=0.0, n_dof=N)
+    # the numbers are checked with or without n_dof
+    with pytest.raises(ValueError, match="torque_limit must be positive"):
+        make_pid(1.0, 1.0, 1.0, dt=DT, torque_limit=[1.0, -1.0])
+    with pytest.raises(ValueError, match=r"PID.ki has non-finite entries \(the first at \(1,\)\)"):
+        make_pid(1.0, [1.0, np.nan], 1.0, dt=DT)
+    with pytest.raises(ValueError, match=r"PID.derivative_filter must be >= 0"):
+        make_pid(1.0, 1.0, 1.0, dt=DT, derivative_filter=-0.01)
     with pytest.raises(ValueError, match="PID.dt must be a positive Python float"):
         make_pid(1.0, 1.0, 1.0, dt=-1.0)
     with pytest.raises(ValueError, match="PID.velocity must be one of"):

@@ -14,6 +14,7 @@ import pytest
 
 import lagrax.dynamics
 from lagrax.control import (
+    Quintic,
     Step,
     Trajectory,
     batch_rollout,
@@ -420,3 +421,42 @@ def test_errors(arm, pid, ref):
         batch_rollout(
             arm, pid, ref, jnp.zeros((3, 2)), jnp.zeros((4, 2)), steps=10, batched=("q0", "qd0")
         )
+
+
+def test_numbers_that_cannot_be_simulated_are_refused_before_tracing(arm, pid, ref):
+    # Under jit these would be tracers and pass unseen (a NaN trajectory flagged diverged):
+    # rollout and batch_rollout check the concrete values first, a whole batch at once.
+    q0, B = jnp.zeros(2), 3
+    with pytest.raises(ValueError, match=r"PID.kp has non-finite entries \(the first at \(0,\)\)"):
+        rollout(arm, pid.replace(kp=jnp.array([jnp.nan, 1.0])), ref, q0, steps=10)
+    kps = jnp.ones((B, 2)).at[2, 1].set(jnp.inf)
+    with pytest.raises(
+        ValueError, match=r"PID.kp has non-finite entries \(the first at \(2, 1\)\)"
+    ):
+        batch_rollout(
+            arm,
+            broadcast_batch(pid, B).replace(kp=kps),
+            ref,
+            jnp.zeros((B, 2)),
+            steps=10,
+            batched=("controller", "q0"),
+        )
+    with pytest.raises(ValueError, match="PID.torque_limit must be positive"):
+        rollout(arm, pid.replace(torque_limit=jnp.array([-1.0, 1.0])), ref, q0, steps=10)
+    with pytest.raises(ValueError, match=r"Quintic.duration must be positive \(seconds\)"):
+        rollout(arm, pid, Quintic(q0, q0 + 1.0, 0.0), q0, steps=10)
+    quintics = jax.vmap(lambda T: Quintic(q0, q0 + 1.0, T))(jnp.array([1.0, 0.0]))
+    with pytest.raises(ValueError, match=r"Quintic.duration must be positive"):
+        batch_rollout(arm, pid, quintics, jnp.zeros((2, 2)), steps=10, batched=("reference", "q0"))
+    with pytest.raises(ValueError, match=r"q0 has non-finite entries \(the first at \(0,\)\)"):
+        rollout(arm, pid, ref, jnp.array([jnp.nan, 0.0]), steps=10)
+    with pytest.raises(ValueError, match=r"qd0 has non-finite entries \(the first at \(1, 0\)\)"):
+        batch_rollout(
+            arm, pid, ref, jnp.zeros((B, 2)), jnp.zeros((B, 2)).at[1, 0].set(jnp.inf),
+            steps=10, batched=("q0", "qd0"),
+        )  # fmt: skip
+    with pytest.raises(ValueError, match=r"the reference gives q, qd, qdd of shapes \(\(3,\)"):
+        rollout(arm, pid, Step(jnp.zeros(3)), q0, steps=10)
+    # the same checks let traced values through (derivatives with respect to gains, q0)
+    cost = lambda kp: jnp.sum(rollout(arm, pid.replace(kp=kp), ref, q0, steps=10).q[-1])  # noqa: E731
+    assert np.all(np.isfinite(jax.grad(cost)(pid.kp)))

@@ -213,3 +213,5 @@ def test_bad_kinematics_inputs_are_refused():
         forward_kinematics(arm, jnp.zeros(2), link=2)
     with pytest.raises(ValueError, match="random_chain needs n_dof >= 1"):
         random_chain(0)
+    with pytest.raises(ValueError, match="planar_two_link needs positive link lengths"):
+        planar_two_link(l2=0.0)  # M would be singular
