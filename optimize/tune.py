@@ -454,6 +454,11 @@ def make_problem(
     if q0.ndim != 1:
         raise ValueError(f"q0 must have shape (n,), got {q0.shape}")
     n = q0.shape[0]
+    if getattr(system, "n_dof", n) != n:
+        raise ValueError(
+            f"q0 must have shape ({system.n_dof},) for this {system.n_dof}-DoF system, got "
+            f"{q0.shape}"
+        )
     dtype = jnp.result_type(controller.kp, q0, float)
     q0 = q0.astype(dtype)
     qd0 = jnp.zeros_like(q0) if qd0 is None else jnp.asarray(qd0, dtype)

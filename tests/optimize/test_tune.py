@@ -275,6 +275,8 @@ def test_problem_errors():
         make_problem(arm, pid.replace(kp=jnp.eye(2)), q0, q0, steps=10)
     with pytest.raises(ValueError, match="robust must be"):
         make_problem(arm, pid, q0, q0, steps=10, robust="median")
+    with pytest.raises(ValueError, match=r"q0 must have shape \(2,\) for this 2-DoF system"):
+        make_problem(arm, pid, q0, jnp.zeros(3), steps=10)
     sc = make_scenarios(2, 3, payloads=[0.0, 1.0, 2.0])
     with pytest.raises(ValueError, match="payload must have shape"):
         make_problem(
