@@ -42,6 +42,7 @@ from lagrax.control.reference import (
 )
 from lagrax.control.rollout import (
     BATCHABLE,
+    RolloutInterrupted,
     Trajectory,
     batch_rollout,
     broadcast_batch,
@@ -62,6 +63,7 @@ __all__ = [
     "PIDState",
     "Quintic",
     "ReferenceValue",
+    "RolloutInterrupted",
     "Sampled",
     "Sinusoid",
     "Step",

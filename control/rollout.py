@@ -93,6 +93,24 @@ class Trajectory:
         return (ds < 0) | (k < ds)
 
 
+class RolloutInterrupted(KeyboardInterrupt):
+    """Ctrl-C during a chunked `batch_rollout`: a `KeyboardInterrupt` that carries the
+    trajectory of the cycles that had finished (`trajectory`, a `Trajectory` of `steps_done`
+    cycles), so a long run keeps what it has computed.
+
+    Example:
+        >>> try:  # doctest: +SKIP
+        ...     traj = batch_rollout(arm, pid, ref, q0s, steps=10**6, chunk=10**4)
+        ... except RolloutInterrupted as stop:
+        ...     traj = stop.trajectory  # stop.steps_done cycles
+    """
+
+    def __init__(self, trajectory: Trajectory, steps_done: int):
+        super().__init__(f"interrupted after {steps_done} cycles")
+        self.trajectory = trajectory
+        self.steps_done = steps_done
+
+
 class _Carry(NamedTuple):
     q: jax.Array  # the state the next cycle starts from (rest at 0 once diverged)
     qd: jax.Array
@@ -454,6 +472,13 @@ def _pad(tree, pad: int):
     return jax.tree_util.tree_map(pad_leaf, tree)
 
 
+def _unpad(traj: Trajectory, B: int) -> Trajectory:
+    """The first B rollouts (those before the padding of an uneven sharding)."""
+    if jax.tree_util.tree_leaves(traj)[0].shape[0] == B:
+        return traj
+    return jax.tree_util.tree_map(lambda x: x[:B], traj)
+
+
 def _batch_carry(controller, q0, qd0, key, *, axes, size: int) -> _Carry:
     """The initial carry of each of the `size` rollouts: every leaf has the batch axis."""
     init_axes = (axes[1], axes[3], axes[4], axes[5])  # controller, q0, qd0, key
@@ -599,7 +624,9 @@ def batch_rollout(
         batched: names among "system", "controller", "reference", "q0", "qd0", "key".
         devices: the devices to shard over (default all); a single device disables sharding.
         chunk: if given, run the horizon in chunks of this many cycles (one compiled chunk,
-            reused), calling `progress(cycles_done)` after each: for progress bars.
+            reused), each waited for, then `progress(cycles_done)` called: for progress bars
+            and interruptible long runs (Ctrl-C raises `RolloutInterrupted`, which holds the
+            trajectory of the chunks that finished).
         progress: callback for chunked runs.
         constant_system: compile the system's parameters into the program as constants, so
             that XLA folds the zeros and ones of its frames and inertias (a third fewer
@@ -623,6 +650,7 @@ def batch_rollout(
     Raises:
         ValueError: for an unknown name in `batched`, batch sizes that disagree, a
             `constant_system` that is traced, or any error `rollout` raises.
+        RolloutInterrupted: on Ctrl-C in a chunked run after at least one chunk finished.
     """
     names = tuple(batched)
     unknown = [b for b in names if b not in BATCHABLE]
@@ -689,21 +717,31 @@ def batch_rollout(
         traj = _batch_rollout_jit(*a, cfg=cfg, axes=axes, size=size)
         if progress is not None:
             progress(cfg.steps)
-    else:
-        system_, controller_, reference_, q0_, qd0_, key_ = a
-        carry = _batch_init(controller_, q0_, qd0_, key_, axes=axes, size=size)
-        pieces, done = [], 0
-        while done < cfg.steps:
+        return _unpad(traj, B)
+    system_, controller_, reference_, q0_, qd0_, key_ = a
+
+    def finish(carry, pieces, done):
+        ys = jax.tree_util.tree_map(lambda *p: jnp.concatenate(p, axis=1), *pieces)
+        part = dataclasses.replace(cfg, steps=done)
+        return _unpad(_batch_finish(reference_, carry, ys, cfg=part, axes=axes), B)
+
+    # (carry, pieces, cycles done) after the chunks that have finished, replaced at once
+    run = (_batch_init(controller_, q0_, qd0_, key_, axes=axes, size=size), (), 0)
+    try:
+        while run[2] < cfg.steps:
+            carry, pieces, done = run
             n = min(chunk, cfg.steps - done)
             carry, ys = _batch_advance(
                 system_, controller_, reference_, carry, done, cfg=cfg, steps=n, axes=axes
             )
-            pieces.append(ys)
-            done += n
+            # waited for, so that progress counts cycles run (not queued: dispatch is
+            # asynchronous) and an interruption knows what has finished
+            jax.block_until_ready(carry)
+            run = (carry, (*pieces, ys), done + n)
             if progress is not None:
-                progress(done)
-        ys = jax.tree_util.tree_map(lambda *p: jnp.concatenate(p, axis=1), *pieces)
-        traj = _batch_finish(reference_, carry, ys, cfg=cfg, axes=axes)
-    if pad:
-        traj = jax.tree_util.tree_map(lambda x: x[:B], traj)
-    return traj
+                progress(run[2])
+    except KeyboardInterrupt:
+        if not run[1]:
+            raise
+        raise RolloutInterrupted(finish(*run), run[2]) from None
+    return finish(*run)

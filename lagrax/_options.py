@@ -427,9 +427,13 @@ def compilation_cache(option: str | None) -> None:
 
 
 def run(command: str, body: Callable[[argparse.Namespace], int], args) -> int:
-    """`body(args)`; a `UsageError` becomes one line on stderr and exit status 2."""
+    """`body(args)`; a `UsageError` becomes one line on stderr and exit status 2, a Ctrl-C
+    that the command did not turn into results of its own one line and status 130."""
     try:
         return body(args)
     except UsageError as e:
         print(f"lagrax {command}: error: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"lagrax {command}: interrupted", file=sys.stderr)
+        return 130

@@ -31,12 +31,7 @@ def main(argv: list[str] | None = None) -> int:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     modules = {}
     for name, help_text in _COMMANDS.items():
-        try:
-            module = importlib.import_module(f"lagrax.{name}")
-        except ModuleNotFoundError as e:
-            if e.name != f"lagrax.{name}":
-                raise
-            continue  # subcommand not built yet
+        module = importlib.import_module(f"lagrax.{name}")
         p = sub.add_parser(name, help=help_text, description=help_text)
         module.add_arguments(p)
         modules[name] = module

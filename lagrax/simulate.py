@@ -11,7 +11,9 @@ Outputs in `--out DIR`: `trajectories.npz` (t (T+1,); q, qd (B, T+1, n) includin
 state; tau (B, T, n); q_ref (T+1, n), or (B, T+1, n) when each rollout has its own reference;
 diverged (B,); and the randomised parameters), `summary.json` (the full configuration and the
 tracking metrics per joint with their spread over the batch) and `tracking.png`. Bad options
-print one line and exit with status 2.
+print one line and exit with status 2. Ctrl-C during a long run (one with a progress bar)
+keeps the cycles that finished: the outputs are written for them, and `summary.json` says
+`"interrupted": true` and `steps_done`.
 
 Precision: float64 turns on `jax_enable_x64` for the process (the command line's own); float32
 builds every array as float32 explicitly.
@@ -361,6 +363,7 @@ def _run(args) -> int:
     else:
         progress = None
     start = time.perf_counter()
+    steps_done = args.steps
     try:
         traj = control.batch_rollout(
             plant,
@@ -380,12 +383,14 @@ def _run(args) -> int:
             # compiled in as constants (faster, shorter compiles)
             constant_system=True,
         )
-        traj = jax.tree_util.tree_map(np.asarray, traj)
+    except control.RolloutInterrupted as stop:  # Ctrl-C: keep the cycles that finished
+        traj, steps_done = stop.trajectory, stop.steps_done
     except ValueError as e:
         raise UsageError(str(e)) from None
     finally:
         if bar is not None:
             bar.close()
+    traj = jax.tree_util.tree_map(np.asarray, traj)
     elapsed = time.perf_counter() - start
 
     # Metrics over the accepted rollouts
@@ -433,6 +438,8 @@ def _run(args) -> int:
 
     summary = {
         "config": config,
+        "interrupted": steps_done < args.steps,
+        "steps_done": steps_done,
         "batch": B,
         "diverged": int(diverged.sum()),
         "diverged_indices": np.nonzero(diverged)[0][:1000].tolist(),
@@ -440,7 +447,7 @@ def _run(args) -> int:
         "units": METRICS,
         "timing": {
             "seconds": elapsed,
-            "steps_per_second": B * args.steps / elapsed,
+            "steps_per_second": B * steps_done / elapsed,
             "note": "includes compilation",
         },
         "versions": {"lagrax": lagrax.__version__, "jax": jax.__version__},
@@ -502,8 +509,10 @@ def _fmt(x, digits=4) -> str:
 
 def _print_summary(summary, names, system_name, ctrl_name, args, elapsed) -> None:
     B = summary["batch"]
+    if summary["interrupted"]:
+        print(f"interrupted: the first {summary['steps_done']} of {args.steps} cycles kept")
     print(
-        f"lagrax simulate: {system_name}, {ctrl_name}, B = {B}, {args.steps} cycles of "
+        f"lagrax simulate: {system_name}, {ctrl_name}, B = {B}, {summary['steps_done']} cycles of "
         f"{args.dt * 1e3:g} ms ({args.integrator}, {args.precision}): {elapsed:.2f} s incl. "
         f"compile, {summary['timing']['steps_per_second']:.3g} steps/s, "
         f"{summary['diverged']} diverged"

@@ -129,6 +129,40 @@ def test_a_negative_seed_is_refused_by_every_command(command, capsys):
     assert "argument --seed: expected a non-negative integer, got '-1'" in err, err
 
 
+def test_ctrl_c_writes_the_cycles_that_finished(tmp_path, monkeypatch, capsys):
+    import tqdm
+
+    from lagrax import simulate
+
+    class Interrupting(tqdm.tqdm):
+        def update(self, n=1):
+            if self.n >= 20:  # Ctrl-C in the update after the third chunk ran
+                raise KeyboardInterrupt
+            return super().update(n)
+
+    monkeypatch.setattr(tqdm, "tqdm", Interrupting)
+    monkeypatch.setattr(simulate, "_chunk", lambda steps, work, quiet: 10)  # a progress bar
+    args = ["simulate", "--batch", "2", "--steps", "40", "--no-plot", "--out", str(tmp_path)]
+    assert cli.main(args) == 0
+    assert "interrupted: the first 30 of 40 cycles kept" in capsys.readouterr().out
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["interrupted"] and summary["steps_done"] == 30
+    data = np.load(tmp_path / "trajectories.npz")
+    assert data["q"].shape == (2, 31, 2) and data["tau"].shape == (2, 30, 2)
+    assert data["t"].shape == (31,) and np.all(np.isfinite(data["q"]))
+
+
+def test_ctrl_c_before_anything_finished_is_one_line_and_status_130(monkeypatch, capsys):
+    from lagrax import simulate
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(simulate, "_check_scalars", interrupted)
+    assert cli.main(["simulate", *STEPS]) == 130
+    assert capsys.readouterr().err == "lagrax simulate: interrupted\n"
+
+
 def test_a_cache_dir_that_cannot_be_made_exits_2(tmp_path, capsys):
     (tmp_path / "file").write_text("")
     code = cli.main(["simulate", "--cache-dir", str(tmp_path / "file" / "cache"), *STEPS])

@@ -15,6 +15,7 @@ import pytest
 import lagrax.dynamics
 from lagrax.control import (
     Quintic,
+    RolloutInterrupted,
     Step,
     Trajectory,
     batch_rollout,
@@ -460,3 +461,24 @@ def test_numbers_that_cannot_be_simulated_are_refused_before_tracing(arm, pid, r
     # the same checks let traced values through (derivatives with respect to gains, q0)
     cost = lambda kp: jnp.sum(rollout(arm, pid.replace(kp=kp), ref, q0, steps=10).q[-1])  # noqa: E731
     assert np.all(np.isfinite(jax.grad(cost)(pid.kp)))
+
+
+def test_ctrl_c_in_a_chunked_batch_keeps_the_chunks_that_finished(arm, pid, ref):
+    q0s = jnp.zeros((3, 2)).at[:, 0].set(jnp.array([0.0, 0.1, 0.2]))
+    full = batch_rollout(arm, pid, ref, q0s, steps=50)
+    seen = []
+
+    def progress(done):  # called once a chunk has run (not merely been queued)
+        seen.append(done)
+        if done == 40:
+            raise KeyboardInterrupt
+
+    with pytest.raises(RolloutInterrupted) as stop:
+        batch_rollout(arm, pid, ref, q0s, steps=50, chunk=20, progress=progress)
+    assert seen == [20, 40] and stop.value.steps_done == 40
+    part = stop.value.trajectory
+    assert part.q.shape == (3, 41, 2) and part.tau.shape == (3, 40, 2) and part.t.shape == (3, 41)
+    for field in ("t", "q", "qd", "q_ref"):
+        np.testing.assert_allclose(getattr(part, field), getattr(full, field)[:, :41], rtol=1e-14)
+    np.testing.assert_allclose(part.tau, full.tau[:, :40], rtol=1e-14)
+    assert isinstance(stop.value, KeyboardInterrupt)  # callers that know nothing of it stop
