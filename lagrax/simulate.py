@@ -517,10 +517,7 @@ def _print_summary(summary, names, system_name, ctrl_name, args, elapsed) -> Non
         f"compile, {summary['timing']['steps_per_second']:.3g} steps/s, "
         f"{summary['diverged']} diverged"
     )
-    col = 28 if B > 1 else 12
-    header = f"{'metric':<26}" + "".join(f"{name:>{col}}" for name in names)
-    print(header)
-    print("-" * len(header))
+    rows = {}
     for metric, unit in METRICS.items():
         cells = []
         for name in names:
@@ -529,6 +526,15 @@ def _print_summary(summary, names, system_name, ctrl_name, args, elapsed) -> Non
                 cells.append(f"{_fmt(s['mean'], 3)} [{_fmt(s['p5'], 3)}, {_fmt(s['p95'], 3)}]")
             else:
                 cells.append(_fmt(s["mean"]))
-        print(f"{metric + ' [' + unit + ']':<26}" + "".join(f"{c:>{col}}" for c in cells))
+        rows[f"{metric} [{unit}]"] = cells
+    # each column as wide as its widest cell, two spaces apart
+    widths = [
+        2 + max(len(name), *(len(c[j]) for c in rows.values())) for j, name in enumerate(names)
+    ]
+    header = f"{'metric':<26}" + "".join(f"{x:>{w}}" for x, w in zip(names, widths, strict=True))
+    print(header)
+    print("-" * len(header))
+    for label, cells in rows.items():
+        print(f"{label:<26}" + "".join(f"{c:>{w}}" for c, w in zip(cells, widths, strict=True)))
     if B > 1:
         print("(mean [5th, 95th percentile] over the rollouts that did not diverge)")
