@@ -43,6 +43,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from lagrax.dynamics._checks import concrete
+
 __all__ = ["PID", "PIDState", "make_pid", "LIMITS", "ANTI_WINDUP", "VELOCITY_SOURCES"]
 
 LIMITS = ("clip", "tanh")
@@ -237,13 +239,13 @@ class PID:
         non-negative options, a whole delay within the buffer."""
         for name in ("kp", "ki", "kd"):
             K = getattr(self, name)
-            bad = ~np.isfinite(np.asarray(K)) if _concrete(K) else False
+            bad = ~np.isfinite(np.asarray(K)) if concrete(K) else False
             if np.any(bad):
                 at = tuple(int(i) for i in np.argwhere(bad)[0])
                 raise ValueError(f"PID.{name} has non-finite entries (the first at {at}): {K}")
         for name in _OPTIONS:
             x = getattr(self, name)
-            if x is None or not _concrete(x):
+            if x is None or not concrete(x):
                 continue
             x = np.asarray(x, dtype=np.float64)
             if name == "torque_limit" and not np.all(x > 0):
@@ -252,7 +254,7 @@ class PID:
                 )
             if name != "torque_limit" and not np.all(x >= 0):
                 raise ValueError(f"PID.{name} must be >= 0, got {x}")
-        if self.delay is not None and _concrete(self.delay):
+        if self.delay is not None and concrete(self.delay):
             d = np.asarray(self.delay, np.float64)
             if not np.all((d == np.round(d)) & (d >= 0) & (d <= self.max_delay)):
                 raise ValueError(
@@ -403,10 +405,6 @@ def _apply(K, x):
 
 def _diagonal(K, n):
     return jnp.diagonal(K) if jnp.ndim(K) == 2 else jnp.broadcast_to(K, (n,))
-
-
-def _concrete(*xs) -> bool:
-    return not any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(xs))
 
 
 def _check_dt(dt):

@@ -26,6 +26,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from lagrax.dynamics._checks import concrete
+
 __all__ = [
     "ReferenceValue",
     "Step",
@@ -98,7 +100,7 @@ def _polynomial(coeffs, sigma, inside, duration):
 def _check_positive(duration, name: str = "duration") -> None:
     """A concrete duration (any shape: also a batch of them) must be > 0; a traced one passes.
     numpy, not jnp: inside a trace a jnp comparison of even a constant is staged out."""
-    if not isinstance(duration, jax.core.Tracer) and not np.all(np.asarray(duration) > 0):
+    if concrete(duration) and not np.all(np.asarray(duration) > 0):
         raise ValueError(f"{name} must be positive (seconds), got {np.asarray(duration)}")
 
 
@@ -385,7 +387,7 @@ def sampled(t, q, qd=None, qdd=None) -> Sampled:
             f"and q {q.shape}"
         )
     t = t.astype(q.dtype)
-    if not isinstance(t, jax.core.Tracer) and not np.all(np.diff(np.asarray(t)) > 0):
+    if concrete(t) and not np.all(np.diff(np.asarray(t)) > 0):
         raise ValueError("sampled needs strictly increasing sample times t")
     if qd is None:
         qd = jnp.gradient(q, t, axis=0)

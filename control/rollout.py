@@ -45,6 +45,7 @@ import numpy as np
 
 from lagrax.control import integrators
 from lagrax.control.reference import as_reference
+from lagrax.dynamics._checks import concrete
 
 __all__ = ["Trajectory", "rollout", "batch_rollout", "broadcast_batch", "BATCHABLE"]
 
@@ -237,7 +238,7 @@ def _check_values(controller, reference, q0, qd0) -> None:
         if check is not None:
             check()
     for name, x in (("q0", q0), ("qd0", qd0)):
-        if x is None or isinstance(x, jax.core.Tracer):
+        if x is None or not concrete(x):
             continue
         x = np.asarray(x)
         bad = ~np.isfinite(x) if jnp.issubdtype(x.dtype, jnp.floating) else False

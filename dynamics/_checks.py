@@ -7,6 +7,13 @@ import jax
 import jax.numpy as jnp
 
 
+def concrete(*trees) -> bool:
+    """Whether the values can be checked in Python: no leaf of the trees is being traced (under
+    jit, grad or vmap a check of a value cannot run, and is left to the caller's concrete
+    call)."""
+    return not any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(trees))
+
+
 def vector(system, x, name: str):
     """`x` as an (n,) floating array for a system of n degrees of freedom, or a ValueError.
 

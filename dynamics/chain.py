@@ -124,11 +124,6 @@ def _default_dtype(dtype):
     return jax.dtypes.canonicalize_dtype(jnp.float64 if dtype is None else dtype)
 
 
-def _is_concrete(*xs) -> bool:
-    """Values can be checked in Python unless they are being traced (jit, grad, vmap)."""
-    return not any(isinstance(x, jax.core.Tracer) for x in xs)
-
-
 def _validate(chain: Chain) -> None:
     """Refuse physically impossible or malformed chains with a message that says what to fix."""
     n = chain.n_dof
@@ -157,7 +152,7 @@ def _validate(chain: Chain) -> None:
             raise ValueError(f"Chain.{field} must be a floating array, got dtype {value.dtype}")
     if len(chain.names) != n:
         raise ValueError(f"Chain needs one name per link ({n}), got {len(chain.names)}")
-    if not _is_concrete(*jax.tree_util.tree_leaves(chain)):
+    if not _checks.concrete(chain):
         return  # traced values (grad through a builder) cannot be inspected here
     values = {f: np.asarray(getattr(chain, f), dtype=np.float64) for f in expected}
     for field, value in values.items():
@@ -463,7 +458,7 @@ def planar_two_link(m1=1.0, m2=1.0, l1=1.0, l2=1.0, g=9.81, *, dtype=None) -> Ch
     """
     dtype = _default_dtype(dtype)
     m1, m2, l1, l2, g = (jnp.asarray(x, dtype=dtype) for x in (m1, m2, l1, l2, g))
-    if _is_concrete(l1, l2) and not (np.all(l1 > 0) and np.all(l2 > 0)):
+    if _checks.concrete(l1, l2) and not (np.all(l1 > 0) and np.all(l2 > 0)):
         raise ValueError(
             f"planar_two_link needs positive link lengths, got l1={l1} and l2={l2} (a point "
             "mass on a link of length 0 sits on its joint's axis and makes M singular)"

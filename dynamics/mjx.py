@@ -87,6 +87,7 @@ import numpy as np
 with contextlib.redirect_stdout(io.StringIO()):
     from mujoco import mjx as _mjx
 
+from lagrax.dynamics import _checks
 from lagrax.dynamics import chain as _chain
 from lagrax.dynamics.lagrangian import (
     bias,
@@ -579,8 +580,7 @@ def to_mjcf(
     """
     if not isinstance(chain, _chain.Chain):
         raise ValueError(f"to_mjcf expects a lagrax.dynamics.Chain, got {type(chain).__name__}")
-    leaves = jax.tree_util.tree_leaves(chain)
-    if any(isinstance(x, jax.core.Tracer) for x in leaves):
+    if not _checks.concrete(chain):
         raise ValueError("to_mjcf needs concrete values; it cannot be called on a traced chain")
     if not inertia_eps >= 1e-15:
         raise ValueError(f"inertia_eps must be >= 1e-15 (MuJoCo's mjMINVAL), got {inertia_eps}")

@@ -9,17 +9,13 @@ their (traceable) arguments, so `jax.vmap` over payload masses builds a batch of
 
 import dataclasses
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
+from lagrax.dynamics import _checks
 from lagrax.dynamics import chain as _chain
 
 __all__ = ["with_payload", "scale_masses"]
-
-
-def _concrete(*xs) -> bool:
-    return not any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(xs))
 
 
 def _check_chain(arm, who):
@@ -65,7 +61,7 @@ def with_payload(arm: _chain.Chain, mass, offset=None) -> _chain.Chain:
         raise ValueError(
             f"payload offset must have shape (3,) (in the last link's frame), got {r.shape}"
         )
-    if _concrete(mass, r):
+    if _checks.concrete(mass, r):
         if not np.isfinite(float(mass)) or float(mass) < 0:
             raise ValueError(f"payload mass must be finite and >= 0 kg, got {float(mass)}")
         if not np.all(np.isfinite(np.asarray(r))):
@@ -111,7 +107,7 @@ def scale_masses(arm: _chain.Chain, scale) -> _chain.Chain:
     s = jnp.asarray(scale, arm.dtype)
     if s.shape not in ((), (n,)):
         raise ValueError(f"mass scale must be a scalar or shape ({n},), got {s.shape}")
-    if _concrete(s) and not np.all(np.asarray(s) > 0):
+    if _checks.concrete(s) and not np.all(np.asarray(s) > 0):
         raise ValueError(f"mass scale factors must be positive, got {np.asarray(s)}")
     s = jnp.broadcast_to(s, (n,))
     return dataclasses.replace(arm, mass=arm.mass * s, inertia=arm.inertia * s[:, None, None])

@@ -28,6 +28,7 @@ import numpy as np
 
 from lagrax.control import ReferenceValue
 from lagrax.dynamics import Chain, LagrangianSystem, inverse_dynamics, mjx_rollout
+from lagrax.dynamics._checks import concrete
 from lagrax.dynamics.mjx import _check_mjx_model
 
 __all__ = [
@@ -98,7 +99,7 @@ def make_dataset(q, qd, qdd, tau, *, dtype=None) -> Dataset:
             raise ValueError(f"Dataset.{name} must be (N, n): one row per sample, got {x.shape}")
         if x.shape != shape:
             raise ValueError(f"Dataset.{name} has shape {x.shape}; expected {shape} like q")
-        if not isinstance(x, jax.core.Tracer) and not bool(jnp.all(jnp.isfinite(x))):
+        if concrete(x) and not bool(jnp.all(jnp.isfinite(x))):
             raise ValueError(f"Dataset.{name} has non-finite entries; drop those samples first")
     return Dataset(*arrays)
 
