@@ -218,13 +218,6 @@ def _initial_state(system, controller, reference, q0, qd0):
     dtype = jnp.result_type(
         *[x for x in (q0, qd0) if jnp.issubdtype(x.dtype, jnp.floating)], *leaves, float
     )
-    value = jax.eval_shape(reference, jnp.zeros((), dtype))
-    shapes = tuple(jnp.shape(x) for x in (value.q, value.qd, value.qdd))
-    if any(shape != q0.shape for shape in shapes):
-        raise ValueError(
-            f"the reference gives q, qd, qdd of shapes {shapes}; the system has "
-            f"{q0.shape[0]} joints, so each must be {q0.shape}"
-        )
     return q0.astype(dtype), qd0.astype(dtype)
 
 
@@ -278,7 +271,14 @@ def _advance(system, controller, reference, carry: _Carry, k0, cfg: _Config, ste
 
     def step(carry: _Carry, k):
         t = k.astype(dtype) * dt
-        tau, cs = controller(t, carry.q, carry.qd, reference(t), carry.controller_state)
+        ref = reference(t)
+        shapes = tuple(jnp.shape(x) for x in (ref.q, ref.qd, ref.qdd))
+        if any(shape != carry.q.shape for shape in shapes):  # at trace time
+            raise ValueError(
+                f"the reference gives q, qd, qdd of shapes {shapes}; the system has "
+                f"{carry.q.shape[0]} joints, so each must be {carry.q.shape}"
+            )
+        tau, cs = controller(t, carry.q, carry.qd, ref, carry.controller_state)
         tau = jnp.asarray(tau)
         if tau.shape != carry.q.shape:
             raise ValueError(
