@@ -354,10 +354,12 @@ def _run(args) -> int:
     if chunk is not None:
         from tqdm import tqdm
 
-        bar = tqdm(total=args.steps, unit="cycle", desc="lagrax simulate", file=sys.stderr)
+        bar = tqdm(total=args.steps, unit="cycle", desc="compiling", file=sys.stderr)
         done = [0]
 
         def progress(k):
+            if not done[0]:
+                bar.set_description("lagrax simulate", refresh=False)
             bar.update(k - done[0])
             done[0] = k
     else:
