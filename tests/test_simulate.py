@@ -134,7 +134,9 @@ def test_ctrl_c_writes_the_cycles_that_finished(tmp_path, monkeypatch, capsys):
 
     from lagrax import simulate
 
-    class Interrupting(tqdm.tqdm):
+    plain = tqdm.tqdm
+
+    class Interrupting(plain):
         def update(self, n=1):
             if self.n >= 20:  # Ctrl-C in the update after the third chunk ran
                 raise KeyboardInterrupt
@@ -149,7 +151,12 @@ def test_ctrl_c_writes_the_cycles_that_finished(tmp_path, monkeypatch, capsys):
     assert summary["interrupted"] and summary["steps_done"] == 30
     data = np.load(tmp_path / "trajectories.npz")
     assert data["q"].shape == (2, 31, 2) and data["tau"].shape == (2, 30, 2)
-    assert data["t"].shape == (31,) and np.all(np.isfinite(data["q"]))
+    assert data["t"].shape == (31,)
+    monkeypatch.setattr(tqdm, "tqdm", plain)  # the same run, uninterrupted
+    assert cli.main([*args[:-1], str(tmp_path / "full")]) == 0
+    full = np.load(tmp_path / "full" / "trajectories.npz")
+    np.testing.assert_array_equal(data["q"], full["q"][:, :31])
+    np.testing.assert_array_equal(data["tau"], full["tau"][:, :30])
 
 
 def test_ctrl_c_before_anything_finished_is_one_line_and_status_130(monkeypatch, capsys):
