@@ -491,13 +491,15 @@ def _tune_and_report(args, problem, info, out, ahead: _Ahead, t_start: float) ->
     if not args.quiet:
         from tqdm import tqdm
 
-        bar = tqdm(total=args.iters, desc="tuning", unit="it", file=sys.stderr)
+        bar = tqdm(total=args.iters, desc="compiling", unit="it", file=sys.stderr)
 
     def progress(row):
         if bar is None:
             return
         if row["iteration"] > 0:
             bar.update(1)
+        else:  # the first evaluation (and its compile) is done
+            bar.set_description_str("tuning", refresh=False)
         s = int(np.argmin(row["loss"]))
         bar.set_postfix(
             cost=f"{row['best_loss']:.4g}",

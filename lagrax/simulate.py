@@ -359,7 +359,7 @@ def _run(args) -> int:
 
         def progress(k):
             if not done[0]:
-                bar.set_description("lagrax simulate", refresh=False)
+                bar.set_description_str("lagrax simulate", refresh=False)
             bar.update(k - done[0])
             done[0] = k
     else:
