@@ -424,6 +424,9 @@ def forward_dynamics(system, q, qd, tau) -> jax.Array:
     $h = C \\dot q + G$ is the `bias`; $\\tau_f$ the chain's `joint_friction` (none for a
     `LagrangianSystem`). Its derivatives, in every input and the system's parameters, come
     from one JVP of the inverse dynamics and the same factor of M (`_forward_dynamics_jvp`).
+    M must be positive definite, as it is for every physical chain; a `LagrangianSystem`
+    whose kinetic energy is not positive definite in $\\dot q$ gets NaN here (and a rollout
+    of it is flagged as diverged at its first step).
 
     Args:
         system: a `Chain` or `LagrangianSystem`.
