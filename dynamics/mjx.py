@@ -899,6 +899,15 @@ def compare_dynamics(chain, mjx_model, qs, qds, taus, *, per_state: bool = False
         True
     """
     _check_mjx_model(mjx_model)
+    if not isinstance(chain, _chain.Chain):
+        raise ValueError(
+            f"compare_dynamics expects a lagrax.dynamics.Chain, got {type(chain).__name__}"
+        )
+    if chain.n_dof != mjx_model.nv:
+        raise ValueError(
+            f"the chain has {chain.n_dof} joints but the MJX model {mjx_model.nv} degrees of "
+            "freedom: compare a chain with its own model (mjx_model(chain)[1])"
+        )
     qs, qds, taus = (jnp.asarray(x) for x in (qs, qds, taus))
     if qs.ndim != 2 or qs.shape != qds.shape or qs.shape != taus.shape:
         raise ValueError(

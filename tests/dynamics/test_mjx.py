@@ -202,6 +202,8 @@ def test_compare_dynamics_reports_max_errors():
     assert errs["mass_matrix_rel"] < 1e-9 and errs["gravity_rel"] > 1.0
     with pytest.raises(ValueError, match=r"shape \(B, n\)"):
         compare_dynamics(arm, mx, qs[0], qds[0], taus[0])
+    with pytest.raises(ValueError, match="the chain has 3 joints but the MJX model 2 degrees"):
+        compare_dynamics(load_model("planar_3link"), mx, qs, qds, taus)
 
 
 # --------------------------------------------------------------------------------------------
