@@ -899,11 +899,7 @@ def compare_dynamics(chain, mjx_model, qs, qds, taus, *, per_state: bool = False
         True
     """
     _check_mjx_model(mjx_model)
-    if not isinstance(chain, _chain.Chain):
-        raise ValueError(
-            f"compare_dynamics expects a lagrax.dynamics.Chain, got {type(chain).__name__}"
-        )
-    if chain.n_dof != mjx_model.nv:
+    if getattr(chain, "n_dof", mjx_model.nv) != mjx_model.nv:
         raise ValueError(
             f"the chain has {chain.n_dof} joints but the MJX model {mjx_model.nv} degrees of "
             "freedom: compare a chain with its own model (mjx_model(chain)[1])"
