@@ -43,7 +43,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from lagrax.dynamics._checks import concrete
+from lagrax.dynamics._checks import check_finite, concrete
 
 __all__ = ["PID", "PIDState", "make_pid", "LIMITS", "ANTI_WINDUP", "VELOCITY_SOURCES"]
 
@@ -238,11 +238,7 @@ class PID:
         batch of controllers before it is traced): finite gains, positive torque limits,
         non-negative options, a whole delay within the buffer."""
         for name in ("kp", "ki", "kd"):
-            K = getattr(self, name)
-            bad = ~np.isfinite(np.asarray(K)) if concrete(K) else False
-            if np.any(bad):
-                at = tuple(int(i) for i in np.argwhere(bad)[0])
-                raise ValueError(f"PID.{name} has non-finite entries (the first at {at}): {K}")
+            check_finite(getattr(self, name), f"PID.{name}")
         for name in _OPTIONS:
             x = getattr(self, name)
             if x is None or not concrete(x):

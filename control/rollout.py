@@ -45,7 +45,7 @@ import numpy as np
 
 from lagrax.control import integrators
 from lagrax.control.reference import as_reference
-from lagrax.dynamics._checks import concrete
+from lagrax.dynamics._checks import check_finite
 
 __all__ = ["Trajectory", "rollout", "batch_rollout", "broadcast_batch", "BATCHABLE"]
 
@@ -231,13 +231,8 @@ def _check_values(controller, reference, q0, qd0) -> None:
         if check is not None:
             check()
     for name, x in (("q0", q0), ("qd0", qd0)):
-        if x is None or not concrete(x):
-            continue
-        x = np.asarray(x)
-        bad = ~np.isfinite(x) if jnp.issubdtype(x.dtype, jnp.floating) else False
-        if np.any(bad):
-            at = tuple(int(i) for i in np.argwhere(bad)[0])
-            raise ValueError(f"{name} has non-finite entries (the first at {at}): {x}")
+        if x is not None:
+            check_finite(x, name)
 
 
 # ------------------------------------------------------------------------------------------

@@ -5,6 +5,7 @@ from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 
 def concrete(*trees) -> bool:
@@ -12,6 +13,20 @@ def concrete(*trees) -> bool:
     jit, grad or vmap a check of a value cannot run, and is left to the caller's concrete
     call)."""
     return not any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(trees))
+
+
+def check_finite(x, name: str) -> None:
+    """A ValueError naming the first non-finite entry of a concrete floating array `x` (any
+    shape, so also a batch); a traced or non-floating one passes."""
+    if not concrete(x):
+        return
+    x = np.asarray(x)
+    if not np.issubdtype(x.dtype, np.floating):
+        return
+    bad = ~np.isfinite(x)
+    if np.any(bad):
+        at = tuple(int(i) for i in np.argwhere(bad)[0])
+        raise ValueError(f"{name} has non-finite entries (the first at {at}): {x}")
 
 
 def vector(system, x, name: str):
