@@ -257,6 +257,40 @@ def _init_carry(controller, q0, qd0, key) -> _Carry:
     return _Carry(q0, qd0, state, jnp.zeros((), bool), jnp.full((), -1, jnp.int32))
 
 
+def _per_joint(carry: _Carry):
+    """`(to_joints, from_joints)`: the carry as the loop holds it, each floating leaf of shape
+    (n,) (q, qd, and the controller's per-joint state) split into its n joints' scalars, and
+    back.
+
+    A batch of such leaves is a (B, n) array. The Lagrangian's sweep in scalar components
+    reads each joint's column of it, and the reverse pass writes each column's cotangent back
+    into a padded (B, n) array: XLA's CPU backend fused the two-link arm's backward cycle into
+    (B, n) loops over those pads, which ran at under half the speed per operation of the
+    forward cycle's (B,) loops. Kept apart, every carried value is a (B,) vector in both
+    passes, and the results are equal bit for bit. Measured on the 2-core CPU (session 17;
+    old and new in one process, interleaved, float32, 1,000 cycles): the two-link arm's
+    reverse-mode gain gradient 1.3-1.6x faster (B = 4096: 1.18-1.33 s -> 0.80-0.82 s), its
+    rollout returning q 1.4x (B = 16384: 18.3M -> 25.8M steps/s), arm6 in scalars returning q
+    1.1x; a rollout returning the whole trajectory, and B = 1, unchanged."""
+    n = carry.q.shape[0]
+    split = [
+        jnp.shape(x) == (n,) and jnp.issubdtype(jnp.result_type(x), jnp.floating)
+        for x in jax.tree_util.tree_leaves(carry)
+    ]
+    treedef = jax.tree_util.tree_structure(carry)
+
+    def to_joints(carry: _Carry) -> list:
+        leaves = jax.tree_util.tree_leaves(carry)
+        pairs = zip(leaves, split, strict=True)
+        return [tuple(x[i] for i in range(n)) if s else x for x, s in pairs]
+
+    def from_joints(parts: list) -> _Carry:
+        leaves = [jnp.stack(x) if s else x for x, s in zip(parts, split, strict=True)]
+        return jax.tree_util.tree_unflatten(treedef, leaves)
+
+    return to_joints, from_joints
+
+
 def _advance(system, controller, reference, carry: _Carry, k0, cfg: _Config, steps: int):
     """`steps` cycles from cycle index k0: `(carry, (tau, q, qd))` with the raw per-step
     outputs stacked (q and qd at the start of each step; the state after the last one is the
@@ -298,24 +332,31 @@ def _advance(system, controller, reference, carry: _Carry, k0, cfg: _Config, ste
         ds = jnp.where(~carry.diverged & ~ok, (k + 1).astype(jnp.int32), carry.diverged_step)
         return _Carry(q_next, qd_next, cs, bad, ds), (tau, carry.q, carry.qd)
 
+    to_joints, from_joints = _per_joint(carry)
+
+    def cycle(parts, k):
+        carry, ys = step(from_joints(parts), k)
+        return to_joints(carry), ys
+
     ks = k0 + jnp.arange(steps, dtype=jnp.int32)
     c = cfg.checkpoint
     if c is None or c >= steps:
-        return jax.lax.scan(step, carry, ks, unroll=cfg.unroll)
+        parts, ys = jax.lax.scan(cycle, to_joints(carry), ks, unroll=cfg.unroll)
+        return from_joints(parts), ys
 
     # Chunks of c steps, each rematerialised in the backward pass: the outer scan stores one
     # carry per chunk, the inner scan's residuals live only while its chunk is differentiated.
     @functools.partial(jax.checkpoint, prevent_cse=False)
-    def chunk(carry, ks_chunk):
-        return jax.lax.scan(step, carry, ks_chunk, unroll=cfg.unroll)
+    def chunk(parts, ks_chunk):
+        return jax.lax.scan(cycle, parts, ks_chunk, unroll=cfg.unroll)
 
     n_chunks, rem = divmod(steps, c)
-    carry, ys = jax.lax.scan(chunk, carry, ks[: n_chunks * c].reshape(n_chunks, c))
+    parts, ys = jax.lax.scan(chunk, to_joints(carry), ks[: n_chunks * c].reshape(n_chunks, c))
     ys = jax.tree_util.tree_map(lambda y: y.reshape((n_chunks * c,) + y.shape[2:]), ys)
     if rem:
-        carry, ys_rem = chunk(carry, ks[n_chunks * c :])
+        parts, ys_rem = chunk(parts, ks[n_chunks * c :])
         ys = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), ys, ys_rem)
-    return carry, ys
+    return from_joints(parts), ys
 
 
 def _trajectory(reference, carry: _Carry, ys, cfg: _Config) -> Trajectory:
