@@ -255,6 +255,32 @@ def test_unrolled_loop_equals_the_plain_one(pid, ref):
             )
 
 
+def test_the_loop_carries_each_joints_state_apart_and_joins_it_exactly():
+    # What the loop splits: the (n,) floating leaves (q, qd, eint, q_prev, edot); the clock,
+    # the flags, the (max_delay, n) histories and the noise key stay whole.
+    pid = make_pid(
+        [9.0, 4.0], [1.0, 0.5], [2.0, 1.0], dt=DT, derivative_filter=0.01, noise_std=0.01,
+        delay=1, max_delay=2,
+    )  # fmt: skip
+    q0, qd0 = jnp.array([0.1, -0.2]), jnp.array([0.3, 0.4])
+    carry = rollout_module._init_carry(pid, q0, qd0, jax.random.key(0))
+    to_joints, from_joints = rollout_module._per_joint(carry)
+    parts = to_joints(carry)
+    leaves = jax.tree_util.tree_leaves(carry)
+    split = [isinstance(p, tuple) for p in parts]
+    assert sum(split) == 5
+    for leaf, part in zip(leaves, parts, strict=True):
+        if isinstance(part, tuple):
+            assert leaf.shape == (2,) and [p.shape for p in part] == [(), ()]
+        else:
+            assert part is leaf
+    joined = jax.tree_util.tree_leaves(from_joints(parts))
+    for a, b in zip(leaves, joined, strict=True):
+        assert a.dtype == b.dtype and a.shape == b.shape
+        if jnp.issubdtype(a.dtype, jnp.floating):
+            np.testing.assert_array_equal(a, b)
+
+
 def test_jit_equals_eager(pid, ref):
     q0 = jnp.array([0.1, -0.2])
     jitted = rollout(CHEAP, pid, ref, q0, steps=5)
