@@ -267,11 +267,12 @@ def _per_joint(carry: _Carry):
     into a padded (B, n) array: XLA's CPU backend fused the two-link arm's backward cycle into
     (B, n) loops over those pads, which ran at under half the speed per operation of the
     forward cycle's (B,) loops. Kept apart, every carried value is a (B,) vector in both
-    passes, and the results are equal bit for bit. Measured on the 2-core CPU (session 17;
-    old and new in one process, interleaved, float32, 1,000 cycles): the two-link arm's
-    reverse-mode gain gradient 1.3-1.6x faster (B = 4096: 1.18-1.33 s -> 0.80-0.82 s), its
-    rollout returning q 1.4x (B = 16384: 18.3M -> 25.8M steps/s), arm6 in scalars returning q
-    1.1x; a rollout returning the whole trajectory, and B = 1, unchanged."""
+    passes, and the results are equal bit for bit. Measured on the 2-core CPU
+    (`benchmarks/bench_carry.py`, both forms compiled in one process and timed in turns,
+    float32): the two-link arm's reverse-mode gain gradient 1.26-1.41x faster (B = 256 to
+    4096), arm6's in scalars 1.28x, whole-trajectory rollouts 1.3-1.4x (two-link and arm6
+    stacked, B = 4096-16384); rollouts returning q only unchanged (0.97-1.03x), and arm6's
+    stacked gradient 0.91-0.99x."""
     n = carry.q.shape[0]
     split = [
         jnp.shape(x) == (n,) and jnp.issubdtype(jnp.result_type(x), jnp.floating)
