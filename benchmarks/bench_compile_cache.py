@@ -17,6 +17,8 @@ import sys
 import tempfile
 import time
 
+from lagrax._xla_flags import add_cpu_fusion_flag
+
 _HERE = os.path.dirname(os.path.abspath(__file__))
 
 
@@ -49,7 +51,7 @@ def main() -> None:
     if args.child:
         return _child(args.model, args.batch, args.steps, args.child)
     env = dict(os.environ)
-    env.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
+    add_cpu_fusion_flag(env)  # MJX's setting; only where the jaxlib knows the flag
     print(f"{args.model}, B = {args.batch}, {args.steps} cycles, float32, reverse-mode gradient")
     print("| process | cache | first call s | a later call s |\n| ---: | --- | ---: | ---: |")
     with tempfile.TemporaryDirectory() as cache:
