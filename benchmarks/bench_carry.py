@@ -1,9 +1,10 @@
-"""The rollout loop's carry per joint (lagrax's, `control.rollout._per_joint`) against the same
-carry as (n,) vectors, in one process: each program compiled side by side, timed in
-interleaved rounds (so that the host's load hits both alike), results compared.
+"""The rollout loop's carry per joint (`control.rollout._per_joint`, lagrax's form on the CPU)
+against the same carry as (n,) vectors (its form elsewhere), in one process: each program
+compiled side by side, timed in interleaved rounds (so that the host's load hits both alike),
+results compared.
 
-The (n,)-vector carry is what the loop held before session 17; here it is obtained by
-replacing `_per_joint` with the identity for one compile. It reuses bench_rollout's problem:
+Each form is forced on whatever backend runs, by replacing `control.rollout._joints_apart`
+for its compile. It reuses bench_rollout's problem:
 the rollouts are its engines (lagrax-qc: the plant compiled in and q returned; lagrax: the
 whole trajectory, here under jit), the gradient its reverse-mode gain gradient of the mean
 squared tracking error. Each program is compiled ahead of time, before the other form's
@@ -63,14 +64,10 @@ def main() -> None:
     import numpy as np
 
     module = importlib.import_module("lagrax.control.rollout")  # the name is also a function
-    per_joint = module._per_joint
-
-    def whole(carry):
-        return (lambda c: c), (lambda c: c)
-
+    joints_apart = module._joints_apart
     fns, results = {}, {}
-    for name, form in (("(n,) vectors", whole), ("per joint", per_joint)):
-        module._per_joint = form
+    for name, apart in (("(n,) vectors", False), ("per joint", True)):
+        module._joints_apart = lambda apart=apart: apart
         jax.clear_caches()  # the loop's form is chosen at trace time: trace everything anew
         start = time.perf_counter()
         fn, args_ = _compiled(args)  # compiled ahead of time: immune to the next clear_caches
@@ -78,7 +75,7 @@ def main() -> None:
         seconds, ops = time.perf_counter() - start, fn.as_text().count(" fusion(")
         print(f"{name}: traced, compiled and run in {seconds:.2f} s ({ops} fusions)")
         fns[name] = functools.partial(fn, *args_)
-    module._per_joint = per_joint
+    module._joints_apart = joints_apart
 
     def difference(a, b):  # relative, of the largest entry; flags and steps must be equal
         if not np.issubdtype(a.dtype, np.floating):

@@ -257,25 +257,39 @@ def _init_carry(controller, q0, qd0, key) -> _Carry:
     return _Carry(q0, qd0, state, jnp.zeros((), bool), jnp.full((), -1, jnp.int32))
 
 
+def _joints_apart() -> bool:
+    """Whether the loop keeps each joint's state apart (`_per_joint`): on the CPU backend only.
+
+    On one H100 (session 18, `benchmarks/bench_carry.py`, B = 16384, float32, rollouts with
+    the plant compiled in) the split carry ran at about half the speed: two-link 0.64G against
+    1.20G steps/s, arm6 in scalars 304M against 547M. Decided at trace time from JAX's
+    default backend, which is what a jitted rollout runs on unless its inputs are placed
+    elsewhere. The two forms agree to round-off (bit for bit in the benchmarks' float32
+    rollouts and gradients)."""
+    return jax.default_backend() == "cpu"
+
+
 def _per_joint(carry: _Carry):
-    """`(to_joints, from_joints)`: the carry as the loop holds it, each floating leaf of shape
-    (n,) (q, qd, and the controller's per-joint state) split into its n joints' scalars, and
-    back.
+    """`(to_joints, from_joints)`: the carry as the loop holds it, and back. Where the joints
+    are kept apart (`_joints_apart`), each floating leaf of shape (n,) (q, qd, and the
+    controller's per-joint state) is split into its n joints' scalars; elsewhere the carry's
+    leaves stay whole.
 
     A batch of such leaves is a (B, n) array. The Lagrangian's sweep in scalar components
     reads each joint's column of it, and the reverse pass writes each column's cotangent back
     into a padded (B, n) array: XLA's CPU backend fused the two-link arm's backward cycle into
     (B, n) loops over those pads, which ran at under half the speed per operation of the
     forward cycle's (B,) loops. Kept apart, every carried value is a (B,) vector in both
-    passes, and the results are equal bit for bit. Measured on the 2-core CPU
+    passes, and the benchmarks' results are equal bit for bit. Measured on the 2-core CPU
     (`benchmarks/bench_carry.py`, both forms compiled in one process and timed in turns,
     float32): the two-link arm's reverse-mode gain gradient 1.26-1.41x faster (B = 256 to
     4096), arm6's in scalars 1.28x, whole-trajectory rollouts 1.3-1.4x (two-link and arm6
     stacked, B = 4096-16384); rollouts returning q only unchanged (0.97-1.03x), and arm6's
     stacked gradient 0.91-0.99x."""
     n = carry.q.shape[0]
+    apart = _joints_apart()
     split = [
-        jnp.shape(x) == (n,) and jnp.issubdtype(jnp.result_type(x), jnp.floating)
+        apart and jnp.shape(x) == (n,) and jnp.issubdtype(jnp.result_type(x), jnp.floating)
         for x in jax.tree_util.tree_leaves(carry)
     ]
     treedef = jax.tree_util.tree_structure(carry)

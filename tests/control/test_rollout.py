@@ -281,6 +281,23 @@ def test_the_loop_carries_each_joints_state_apart_and_joins_it_exactly():
             np.testing.assert_array_equal(a, b)
 
 
+def test_the_joints_stay_whole_off_the_cpu_and_the_rollout_is_the_same(monkeypatch, pid, ref):
+    # The GPU's form (session 18: there the split carry halved the rollouts), forced here: no
+    # leaf is split, and the trajectory equals the CPU form's to round-off (XLA may order a
+    # sum differently: 1 ulp here in float64), flags and divergence steps exactly.
+    assert rollout_module._joints_apart()  # the tests run on the CPU backend
+    q0 = jnp.array([0.1, -0.2])
+    apart = jax.tree_util.tree_leaves(rollout(CHEAP, pid, ref, q0, steps=20))
+    monkeypatch.setattr(rollout_module, "_joints_apart", lambda: False)
+    jax.clear_caches()  # the form is chosen at trace time
+    carry = rollout_module._init_carry(pid, q0, jnp.zeros(2), jax.random.key(0))
+    to_joints, _ = rollout_module._per_joint(carry)
+    assert not any(isinstance(part, tuple) for part in to_joints(carry))
+    whole = jax.tree_util.tree_leaves(rollout(CHEAP, pid, ref, q0, steps=20))
+    for a, b in zip(apart, whole, strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-14, atol=1e-15)
+
+
 def test_jit_equals_eager(pid, ref):
     q0 = jnp.array([0.1, -0.2])
     jitted = rollout(CHEAP, pid, ref, q0, steps=5)
