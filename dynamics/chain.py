@@ -681,8 +681,12 @@ def joint_frames(chain: Chain) -> JointFrames:
     of joint i seen from its own frame is the unit z screw) the product of exponentials becomes
     $T_{F_i}(q) = T_{F_{i-1}}(q)\\, C_i\\, e^{[\\hat z] q_i}$ with
     $C_i = (F_{i-1}^0)^{-1} F_i^0$.
+
+    $F_0^0$ is the space frame, so $C_1 = F_1^0$ with no product: a product with an identity
+    built in the trace (`jnp.eye`: an iota, not a constant) is neither folded nor hoisted out
+    of a rollout's loop by XLA, and on a GPU it cost three tiny kernels per control cycle.
     """
-    R_prev, p_prev = jnp.eye(3, dtype=chain.dtype), jnp.zeros(3, chain.dtype)
+    R_prev = p_prev = None  # the space frame
     frames = []
     for i, joint_type in enumerate(chain.joint_types):
         v, w = chain.screw[i, :3], chain.screw[i, 3:]
@@ -694,8 +698,8 @@ def joint_frames(chain: Chain) -> JointFrames:
         R_link = R.T @ R_home  # link axes in the joint frame
         frames.append(
             (
-                R_prev.T @ R,
-                R_prev.T @ (p - p_prev),
+                R if R_prev is None else R_prev.T @ R,
+                p if p_prev is None else R_prev.T @ (p - p_prev),
                 R.T @ (p_home - p) + R_link @ chain.com[i],
                 R_link @ chain.inertia[i] @ R_link.T,
             )
