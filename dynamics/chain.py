@@ -682,9 +682,10 @@ def joint_frames(chain: Chain) -> JointFrames:
     $T_{F_i}(q) = T_{F_{i-1}}(q)\\, C_i\\, e^{[\\hat z] q_i}$ with
     $C_i = (F_{i-1}^0)^{-1} F_i^0$.
 
-    $F_0^0$ is the space frame, so $C_1 = F_1^0$ with no product: a product with an identity
-    built in the trace (`jnp.eye`: an iota, not a constant) is neither folded nor hoisted out
-    of a rollout's loop by XLA, and on a GPU it cost three tiny kernels per control cycle.
+    $F_0^0$ is the space frame, so $C_1 = F_1^0$ with no product: XLA does not fold a product
+    with an identity built in the trace (`jnp.eye`: an iota, not a constant), and its GPU
+    backend kept it in a rollout's loop, three tiny kernels per control cycle (the CPU's
+    hoisted it out).
     """
     R_prev = p_prev = None  # the space frame
     frames = []

@@ -288,12 +288,14 @@ def test_the_joints_stay_whole_off_the_cpu_and_the_rollout_is_the_same(monkeypat
     assert rollout_module._joints_apart()  # the tests run on the CPU backend
     q0 = jnp.array([0.1, -0.2])
     apart = jax.tree_util.tree_leaves(rollout(CHEAP, pid, ref, q0, steps=20))
-    monkeypatch.setattr(rollout_module, "_joints_apart", lambda: False)
-    jax.clear_caches()  # the form is chosen at trace time
-    carry = rollout_module._init_carry(pid, q0, jnp.zeros(2), jax.random.key(0))
-    to_joints, _ = rollout_module._per_joint(carry)
-    assert not any(isinstance(part, tuple) for part in to_joints(carry))
-    whole = jax.tree_util.tree_leaves(rollout(CHEAP, pid, ref, q0, steps=20))
+    with monkeypatch.context() as patch:
+        patch.setattr(rollout_module, "_joints_apart", lambda: False)
+        jax.clear_caches()  # the form is chosen at trace time
+        carry = rollout_module._init_carry(pid, q0, jnp.zeros(2), jax.random.key(0))
+        to_joints, _ = rollout_module._per_joint(carry)
+        assert not any(isinstance(part, tuple) for part in to_joints(carry))
+        whole = jax.tree_util.tree_leaves(rollout(CHEAP, pid, ref, q0, steps=20))
+    jax.clear_caches()  # the tests that follow trace in the CPU's form again
     for a, b in zip(apart, whole, strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-14, atol=1e-15)
 

@@ -93,8 +93,8 @@ def test_joint_frame_lagrangian_equals_the_space_frame_energies(seed):
 
 
 def test_joint_frames_build_no_identity_that_a_rollout_loop_would_keep():
-    # XLA neither folds an iota-built identity nor hoists its products out of a loop: on a GPU
-    # C_1 = I^T R cost three kernels in every control cycle (session 18).
+    # XLA does not fold an iota-built identity, and on a GPU it kept C_1 = I^T R in the
+    # rollout loop: three kernels in every control cycle (session 18).
     for chain in (planar_two_link(), random_chain(6, seed=0, prismatic_fraction=0.5)):
         jaxpr = jax.make_jaxpr(joint_frames)(chain)
         primitives = {eqn.primitive.name for eqn in jaxpr.jaxpr.eqns}
