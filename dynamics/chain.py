@@ -958,26 +958,51 @@ def sweep(chain: Chain):
         gamma, height = gravity, 0.0
         K = P = 0.0
         for i, (joint_type, R, p, com, inertia, m) in enumerate(links):
-            if joint_type == REVOLUTE:
-                R = V.turned(R, cos[i], sin[i])
-            else:
-                p = V.add(p, V.scaled_column(R, 2, q[i]))
-            # R now takes frame i's axes to frame i-1's: V.mtv(R, x) is x in frame i's axes
-            height = _sum(height, V.dot(gamma, p))
-            gamma = V.mtv(R, gamma)
-            v = V.mtv(R, V.add(v, V.cross(w, p)))
-            w = V.mtv(R, w)
-            if joint_type == REVOLUTE:
-                w = V.plus_z(w, qd[i])
-            else:
-                v = V.plus_z(v, qd[i])
-            v_com = V.add(v, V.cross(w, com))
-            w_inertia = V.dot(w, V.mv(inertia, w))
-            K = K + 0.5 * (m * V.dot(v_com, v_com) + w_inertia)
-            P = P - m * _sum(height, V.dot(gamma, com))
+            c, s = (cos[i], sin[i]) if joint_type == REVOLUTE else (None, None)
+            state = (w, v, gamma, height)
+            # the first links, where the base's known zeros still save work, traced inline
+            step = _link if any(_is_zero(x) for x in state) else _link_jit
+            w, v, gamma, height, dK, dP = step(
+                V, joint_type, R, p, com, inertia, m, c, s, q[i], qd[i], *state
+            )
+            K = K + dK
+            P = P - dP
         return K - P
 
     return L
+
+
+def _link(V, joint_type, R, p, com, inertia, m, c, s, qi, qdi, w, v, gamma, height):
+    """One link of `sweep`'s L: from the parent's body twist (w, v), gravity in its frame and
+    its origin's height, link i's (w, v, gamma, height) and its kinetic and potential energy.
+    c, s: cos and sin of a revolute joint's q_i (None for a prismatic one)."""
+    if joint_type == REVOLUTE:
+        R = V.turned(R, c, s)
+    else:
+        p = V.add(p, V.scaled_column(R, 2, qi))
+    # R now takes frame i's axes to frame i-1's: V.mtv(R, x) is x in frame i's axes
+    height = _sum(height, V.dot(gamma, p))
+    gamma = V.mtv(R, gamma)
+    v = V.mtv(R, V.add(v, V.cross(w, p)))
+    w = V.mtv(R, w)
+    if joint_type == REVOLUTE:
+        w = V.plus_z(w, qdi)
+    else:
+        v = V.plus_z(v, qdi)
+    v_com = V.add(v, V.cross(w, com))
+    w_inertia = V.dot(w, V.mv(inertia, w))
+    dK = 0.5 * (m * V.dot(v_com, v_com) + w_inertia)
+    dP = m * _sum(height, V.dot(gamma, com))
+    return w, v, gamma, height, dK, dP
+
+
+# Jitted, for its trace: JAX caches a nested jit's trace and each of its derivative rules, so
+# the links after the first ones (the same shapes) are traced once per transformation instead
+# of once per link; XLA inlines the calls. Measured (2-core CPU, session 18, arm6 reverse-mode
+# gain gradient, `.trace` in turns in one process): 3.4-3.7 s instead of 4.7-6.1 s stacked,
+# 6.0-7.2 s instead of 10.3-10.9 s in scalars; rollouts and gradients as fast or faster, the
+# results equal to round-off.
+_link_jit = jax.jit(_link, static_argnums=(0, 1))
 
 
 def _check_chain(chain) -> None:
