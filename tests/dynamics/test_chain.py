@@ -101,6 +101,20 @@ def test_joint_frames_build_no_identity_that_a_rollout_loop_would_keep():
         assert "iota" not in primitives, primitives
 
 
+def test_the_links_after_the_base_are_traced_once():
+    # `chain._link_jit`: the links whose inputs no longer hold the base's known zeros (all but
+    # the first two of a revolute chain) are calls of one jitted function with one trace.
+    chain = random_chain(6, seed=1, prismatic_fraction=0.0)
+    jaxpr = jax.make_jaxpr(lambda q, qd: lagrangian(chain, q, qd))(jnp.zeros(6), jnp.ones(6))
+    calls = [
+        eqn
+        for eqn in jaxpr.jaxpr.eqns
+        if eqn.primitive.name in ("pjit", "jit") and eqn.params["name"] == "_link"
+    ]
+    assert len(calls) == 4
+    assert len({id(eqn.params["jaxpr"]) for eqn in calls}) == 1
+
+
 def _joint_frame_pose(frames, i):
     T = jnp.eye(4)
     for k in range(i + 1):
