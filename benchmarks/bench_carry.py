@@ -4,14 +4,13 @@ compiled side by side, timed in interleaved rounds (so that the host's load hits
 results compared.
 
 Each form is forced on whatever backend runs, by replacing `control.rollout._joints_apart`
-for its compile. It reuses bench_rollout's problem:
-the rollouts are its engines (lagrax-qc: the plant compiled in and q returned; lagrax: the
-whole trajectory, here under jit), the gradient its reverse-mode gain gradient of the mean
-squared tracking error. Each program is compiled ahead of time, before the other form's
-`jax.clear_caches()`, which would otherwise make a jitted function trace again in the form
-then in force. On a CPU with jaxlib < 0.11 it runs with
-`XLA_FLAGS=--xla_cpu_use_fusion_emitters=false` (added unless XLA_FLAGS sets it), as the
-command line does.
+for its compile. It reuses bench_rollout's problem: the rollouts are its engines (lagrax-qc:
+the plant compiled in and q returned; lagrax: the whole trajectory, here under jit), the
+gradient its reverse-mode gain gradient of the mean squared tracking error. Each program is
+compiled ahead of time, before the other form's `jax.clear_caches()`, which would otherwise
+make a jitted function trace again in the form then in force. On a CPU with jaxlib < 0.11 it
+runs with `XLA_FLAGS=--xla_cpu_use_fusion_emitters=false` (added unless XLA_FLAGS sets it),
+as the command line does.
 
     python benchmarks/bench_carry.py                                  # two-link, gradient
     python benchmarks/bench_carry.py --model arm6 --form scalar --what lagrax-qc --batch 16384
