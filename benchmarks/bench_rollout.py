@@ -31,6 +31,13 @@ timed calls), steps per second = B T / run time, and the ratio lagrax / MJX. Bef
 the engines' final states at B = 1 are compared (they must agree to 1e-4 in float32, 1e-8 in
 float64).
 
+Compiler options: every program compiles with lagrax's `COMPILER_OPTIONS` (XLA's CPU fast
+math with NaN, infinity, division and functions honoured: `lagrax.dynamics._compile`). lagrax's
+own entry points use them; the programs this script jits itself (lagrax-q, lagrax-qc, MJX, the
+gradients) pass them, as the docs tell users who jit lagrax code to. MJX gets the same
+options: on the CPU they make its rollouts 1.1x faster and lagrax's 1.3-2x
+(`bench_fast_math.py` measures both with and without them).
+
 XLA_FLAGS: on CPU, MJX on chains of 5+ bodies is 10-100x slower with XLA's fusion emitters
 (jax >= 0.7; jax issue 33761, mujoco issue 2957). Every engine runs twice, in separate worker
 processes (XLA reads the flag at startup): with the default emitters ("fusion on") and with
@@ -151,7 +158,7 @@ def _time(fn, repeats: int):
     return first, best
 
 
-def _rollout_fn(
+def _program(
     engine: str,
     model: str,
     dtype: str,
@@ -162,9 +169,12 @@ def _rollout_fn(
     payload: list[float] | None = None,
     form: str = "auto",
 ):
-    """A no-argument function running the batch; also returns (final q of rollout 0, diverged).
-    With `payload` (lo, hi), each of lagrax's rollouts (not lagrax-L's) gets its own plant: a
-    seeded uniform payload in [lo, hi] kg at the last link (`with_payload`)."""
+    """`(fun, args, jitted)`: engine's batch as a function of its arguments, returning (q of
+    every rollout, diverged), and whether the engine runs it under `jax.jit` (lagrax-q,
+    lagrax-qc, MJX); the others call lagrax's `batch_rollout` as it is (which compiles with
+    `COMPILER_OPTIONS` itself). With `payload` (lo, hi), each of lagrax's rollouts (not
+    lagrax-L's) gets its own plant: a seeded uniform payload in [lo, hi] kg at the last link
+    (`with_payload`)."""
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -196,12 +206,10 @@ def _rollout_fn(
             )
             return traj.q, traj.diverged
 
-        if engine == "lagrax-q":  # jitted: XLA drops what is not returned, as for MJX
-            batch = jax.jit(batch)
         if engine == "lagrax-qc":  # the model closed over: concrete, so compiled in
-            jitted = jax.jit(lambda pid, q0s: batch(chain, pid, q0s))
-            return lambda: jitted(pid, q0s)
-        return lambda: batch(chain, pid, q0s)
+            return (lambda pid, q0s: batch(chain, pid, q0s)), (pid, q0s), True
+        # lagrax-q jitted: XLA drops what is not returned, as for MJX
+        return batch, (chain, pid, q0s), engine == "lagrax-q"
     from lagrax.dynamics.mjx import mjx_model, mjx_rollout
 
     _, m = mjx_model(chain)
@@ -209,8 +217,7 @@ def _rollout_fn(
     def controller(t, q, qd, state):
         return pid(t, q, qd, ref(t), state)
 
-    @jax.jit
-    def batched(q0s):
+    def batched_mjx(q0s):
         def one(q0):
             r = mjx_rollout(
                 m,
@@ -227,7 +234,20 @@ def _rollout_fn(
 
         return jax.vmap(one)(q0s)
 
-    return lambda: batched(q0s)
+    return batched_mjx, (q0s,), True
+
+
+def _rollout_fn(*args, **kwargs):
+    """A no-argument function running `_program`'s batch; the jitted engines (MJX among them)
+    compile with lagrax's `COMPILER_OPTIONS`, so every engine runs under the same options."""
+    import jax
+
+    from lagrax.dynamics import COMPILER_OPTIONS
+
+    fun, fun_args, jitted = _program(*args, **kwargs)
+    if jitted:
+        fun = jax.jit(fun, compiler_options=COMPILER_OPTIONS)
+    return functools.partial(fun, *fun_args)
 
 
 def _worker_rollouts(spec: dict) -> None:
@@ -329,13 +349,16 @@ def _worker_grads(spec: dict) -> None:
         spec["unroll"],
         spec["form"],
     )
+    from lagrax.dynamics import COMPILER_OPTIONS
+
     fns = {
-        "rollout cost": jax.jit(cost),
-        "grad reverse": jax.jit(jax.grad(cost)),
+        "rollout cost": cost,
+        "grad reverse": jax.grad(cost),
         # every cycle rematerialised: only the carry is stored, the backward loop recomputes
-        "grad reverse, checkpoint=1": jax.jit(jax.grad(functools.partial(cost, checkpoint=1))),
-        "grad forward": jax.jit(jax.jacfwd(cost)),
+        "grad reverse, checkpoint=1": jax.grad(functools.partial(cost, checkpoint=1)),
+        "grad forward": jax.jacfwd(cost),
     }
+    fns = {k: jax.jit(f, compiler_options=COMPILER_OPTIONS) for k, f in fns.items()}
     base = {k: spec[k] for k in ("model", "fusion", "dtype", "integrator", "steps", "B", "unroll")}
     base.update(engine="lagrax", device=str(jax.devices()[0]), params=3 * n_dof)
     firsts, best = {}, {}
@@ -365,6 +388,7 @@ def _worker_memory(spec: dict) -> None:
     import jax.numpy as jnp
 
     from lagrax import control
+    from lagrax.dynamics import COMPILER_OPTIONS
 
     chain, pid, ref, q0s = _problem(spec["model"], spec["dtype"], 1, spec["form"])
     steps = spec["steps"]
@@ -377,7 +401,8 @@ def _worker_memory(spec: dict) -> None:
             return jnp.mean(traj.error**2)
 
         start = time.perf_counter()
-        compiled = jax.jit(jax.grad(cost)).lower(pid.gains).compile()
+        compiled = jax.jit(jax.grad(cost), compiler_options=COMPILER_OPTIONS)
+        compiled = compiled.lower(pid.gains).compile()
         compile_s = time.perf_counter() - start
         mem = compiled.memory_analysis()
         _emit(

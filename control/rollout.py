@@ -46,6 +46,7 @@ import numpy as np
 from lagrax.control import integrators
 from lagrax.control.reference import as_reference
 from lagrax.dynamics._checks import check_finite
+from lagrax.dynamics._compile import jit
 
 __all__ = ["Trajectory", "rollout", "batch_rollout", "broadcast_batch", "BATCHABLE"]
 
@@ -410,7 +411,7 @@ def _rollout(system, controller, reference, q0, qd0, key, cfg: _Config) -> Traje
     return _trajectory(reference, carry, ys, cfg)
 
 
-_rollout_jit = jax.jit(_rollout, static_argnames=("cfg",))
+_rollout_jit = jit(_rollout, static_argnames=("cfg",))
 
 
 def rollout(
@@ -555,7 +556,7 @@ def _batch_trajectory(reference, carry, ys, *, cfg, axes):
     return jax.vmap(fn, in_axes=(axes[2], 0, 0))(reference, carry, ys)
 
 
-@functools.partial(jax.jit, static_argnames=("cfg", "axes", "size"))
+@functools.partial(jit, static_argnames=("cfg", "axes", "size"))
 def _batch_rollout_jit(system, controller, reference, q0, qd0, key, *, cfg, axes, size):
     # The initial carry is built with the batch axis on every leaf (not by vmap of
     # `_rollout`): a carry leaf that starts shared and becomes batched in the loop (the
@@ -568,9 +569,9 @@ def _batch_rollout_jit(system, controller, reference, q0, qd0, key, *, cfg, axes
     return _batch_trajectory(reference, carry, ys, cfg=cfg, axes=axes)
 
 
-_batch_init = jax.jit(_batch_carry, static_argnames=("axes", "size"))
-_batch_advance = jax.jit(_batch_cycles, static_argnames=("cfg", "steps", "axes"))
-_batch_finish = jax.jit(_batch_trajectory, static_argnames=("cfg", "axes"))
+_batch_init = jit(_batch_carry, static_argnames=("axes", "size"))
+_batch_advance = jit(_batch_cycles, static_argnames=("cfg", "steps", "axes"))
+_batch_finish = jit(_batch_trajectory, static_argnames=("cfg", "axes"))
 
 
 class _Constants:

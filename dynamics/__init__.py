@@ -1,6 +1,7 @@
 """lagrax.dynamics: serial chains, Lagrangian dynamics by autodiff, and the MJX bridge."""
 
 from lagrax.dynamics import lie
+from lagrax.dynamics._compile import COMPILER_OPTIONS
 from lagrax.dynamics.chain import (
     PRISMATIC,
     REVOLUTE,
@@ -47,6 +48,7 @@ from lagrax.dynamics.mjx import (
 from lagrax.dynamics.payload import scale_masses, with_payload
 
 __all__ = [
+    "COMPILER_OPTIONS",
     "PRISMATIC",
     "REVOLUTE",
     "Chain",

@@ -7,6 +7,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from lagrax.dynamics._compile import jit
+
 
 def concrete(*trees) -> bool:
     """Whether the values can be checked in Python: no leaf of the trees is being traced (under
@@ -60,7 +62,7 @@ def entry_point(check_system: Callable[[object], None], **jit_kwargs):
     """
 
     def decorate(fn):
-        jitted = jax.jit(fn, **jit_kwargs)
+        jitted = jit(fn, **jit_kwargs)
 
         @functools.wraps(fn)
         def wrapper(system, *args, **kwargs):

@@ -442,7 +442,7 @@ def forward_dynamics(system, q, qd, tau) -> jax.Array:
     return _forward_dynamics(system, q, qd, _checks.vector(system, tau, "tau"))
 
 
-@jax.jit
+@jax.jit  # always called inside a lagrax program (no compiler options: `_compile`)
 def _forward(system, q, qd, tau):
     """$\\ddot q$ and M's Cholesky factor (which the derivative rule below reuses).
 

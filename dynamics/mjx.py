@@ -89,6 +89,7 @@ with contextlib.redirect_stdout(io.StringIO()):
 
 from lagrax.dynamics import _checks
 from lagrax.dynamics import chain as _chain
+from lagrax.dynamics._compile import jit
 from lagrax.dynamics.lagrangian import (
     bias,
     coriolis_matrix,
@@ -867,7 +868,7 @@ def dynamics_errors(chain, mjx_model, q, qd, tau) -> dict[str, jax.Array]:
 _CHECK_COMPILER_OPTIONS = {"xla_backend_optimization_level": 0}
 
 
-@functools.partial(jax.jit, compiler_options=_CHECK_COMPILER_OPTIONS)
+@functools.partial(jit, compiler_options=_CHECK_COMPILER_OPTIONS)
 def _batch_errors(chain, mjx_model, qs, qds, taus):
     return jax.vmap(dynamics_errors, in_axes=(None, None, 0, 0, 0))(chain, mjx_model, qs, qds, taus)
 
@@ -1008,7 +1009,7 @@ def mjx_rollout(
     )
 
 
-@functools.partial(jax.jit, static_argnames=("steps", "integrator", "controller", "unroll"))
+@functools.partial(jit, static_argnames=("steps", "integrator", "controller", "unroll"))
 def _rollout(m, q0, qd0, dt, torques, controller_state, *, steps, integrator, controller, unroll):
     d0 = _state_for(m, q0, qd0, jnp.zeros(m.nv))
     dtype = d0.qpos.dtype

@@ -264,6 +264,7 @@ def _run(args) -> int:
     from lagrax import control
     from lagrax.dynamics import chain as chain_module
     from lagrax.dynamics import scale_masses, with_payload, with_sweep_form
+    from lagrax.dynamics._compile import jit
 
     dtype = jnp.float64 if args.precision == "float64" else jnp.float32
     system, system_name = _system(args.system, dtype, args.sweep)
@@ -397,7 +398,7 @@ def _run(args) -> int:
 
     # Metrics over the accepted rollouts
     diverged = np.asarray(traj.diverged)
-    metrics_of = jax.jit(tracking_metrics)  # fused: 3x faster than NumPy (arm6, B = 16384)
+    metrics_of = jit(tracking_metrics)  # fused: 3x faster than NumPy (arm6, B = 16384)
     chunks = [  # a thousand rollouts at a time bound the temporaries' memory
         metrics_of(
             traj.t[0], traj.q[b : b + 1024], traj.q_ref[b : b + 1024], traj.tau[b : b + 1024]

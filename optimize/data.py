@@ -29,6 +29,7 @@ import numpy as np
 from lagrax.control import ReferenceValue
 from lagrax.dynamics import Chain, LagrangianSystem, inverse_dynamics, mjx_rollout
 from lagrax.dynamics._checks import concrete
+from lagrax.dynamics._compile import jit
 from lagrax.dynamics.mjx import _check_mjx_model
 
 __all__ = [
@@ -272,7 +273,7 @@ def chunked(fn, *arrays, chunk: int = CHUNK):
     return jax.tree_util.tree_map(lambda *ys: jnp.concatenate(ys, axis=0), *outs)
 
 
-@jax.jit
+@jit
 def _inverse_dynamics_samples(system, excitation, t):
     ref = jax.vmap(excitation)(t)
     tau = jax.vmap(functools.partial(inverse_dynamics, system))(ref.q, ref.qd, ref.qdd)

@@ -47,6 +47,7 @@ import optax
 import scipy.linalg
 
 from lagrax.dynamics import Chain, friction_law, inverse_dynamics, joint_friction, make_chain
+from lagrax.dynamics._compile import jit
 from lagrax.optimize.data import Dataset, chunked
 
 __all__ = [
@@ -238,7 +239,7 @@ def regressor(chain: Chain, q, qd, qdd, *, friction: bool = False) -> jax.Array:
     return Y
 
 
-@jax.jit
+@jit
 def _regressors(chain, q, qd, qdd):
     return jax.vmap(lambda a, b, c: _regressor(chain, a, b, c, False))(q, qd, qdd)
 
@@ -515,7 +516,7 @@ class ConsistentFit:
     friction: Friction | None
 
 
-@functools.partial(jax.jit, static_argnames=("n_dof", "friction", "steps", "solver"))
+@functools.partial(jit, static_argnames=("n_dof", "friction", "steps", "solver"))
 def _minimise(theta0, G, b, c, prior, weight, *, n_dof, friction, steps, solver):
     def to_pi(theta):
         pi = _theta_to_pi(theta, n_dof)

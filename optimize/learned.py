@@ -51,6 +51,7 @@ from lagrax.dynamics import (
     kinetic_energy,
     potential_energy,
 )
+from lagrax.dynamics._compile import jit
 from lagrax.optimize.data import Dataset
 
 __all__ = [
@@ -305,7 +306,7 @@ def mlp_forward(params, q, qd, tau):
 # --------------------------------------------------------------------------------------------
 
 
-@functools.partial(jax.jit, static_argnames=("predict", "steps", "frozen"))
+@functools.partial(jit, static_argnames=("predict", "steps", "frozen"))
 def _train(params, inputs, target, weight, learning_rate, *, predict, steps, frozen):
     # The optimiser is built inside from traced numbers, so another learning rate or dataset
     # of the same shape reuses the compiled loop (a fresh optax schedule object would not).
@@ -433,7 +434,7 @@ class ModelRollout:
     diverged: jax.Array
 
 
-@functools.partial(jax.jit, static_argnames=("forward", "steps", "dt", "substeps", "bound"))
+@functools.partial(jit, static_argnames=("forward", "steps", "dt", "substeps", "bound"))
 def _simulate(forward, params, controller, reference, q0, qd0, *, steps, dt, substeps, bound):
     dtype = q0.dtype
     h = dt / substeps
@@ -520,7 +521,7 @@ def simulate(
     )  # fmt: skip
 
 
-@jax.jit
+@jit
 def _energies(system, q, qd):
     def one(q, qd):
         return kinetic_energy(system, q, qd) + potential_energy(system, q)

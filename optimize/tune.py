@@ -58,6 +58,7 @@ import optax
 from lagrax.control import PID, Trajectory, apply_limit, as_reference, broadcast_batch, rollout
 from lagrax.control.rollout import _Constant, _value
 from lagrax.dynamics import Chain, gravity, mass_matrix
+from lagrax.dynamics._compile import jit
 from lagrax.dynamics.payload import scale_masses, with_payload
 from lagrax.optimize.cost import Cost, trajectory_cost
 
@@ -626,8 +627,8 @@ def _evaluate_impl(problem, gains_batch):
     return jax.vmap(one)(gains_batch)
 
 
-_evaluate_jit = jax.jit(_evaluate_impl)
-_evaluate_fast = jax.jit(_evaluate_impl, compiler_options=_FAST_COMPILE)
+_evaluate_jit = jit(_evaluate_impl)
+_evaluate_fast = jit(_evaluate_impl, compiler_options=_FAST_COMPILE)
 
 
 def _gain_shapes(problem: Problem, size: int) -> dict:
@@ -754,13 +755,13 @@ def _value_and_grad_impl(fun, theta, args):
     return jax.vmap(one)(theta)
 
 
-_value_and_grad_jit = jax.jit(_value_and_grad_impl, static_argnames=("fun",))
-_value_and_grad_fast = jax.jit(
+_value_and_grad_jit = jit(_value_and_grad_impl, static_argnames=("fun",))
+_value_and_grad_fast = jit(
     _value_and_grad_impl, static_argnames=("fun",), compiler_options=_FAST_COMPILE
 )
 
 
-@functools.partial(jax.jit, static_argnames=("optimizer",))
+@functools.partial(jit, static_argnames=("optimizer",))
 def _propose(optimizer, state: _State, lower, upper, clip):
     """The next candidate of every start: a clipped optax step from its accepted point."""
 
@@ -777,7 +778,7 @@ def _propose(optimizer, state: _State, lower, upper, clip):
     return jax.vmap(one)(state.theta, state.opt_state, state.grad, state.lr)
 
 
-@jax.jit
+@jit
 def _accept(state: _State, cand, new_opt, loss, grad, diverged, lr_cut, min_lr):
     """Accept each start's candidate if its loss and gradient are finite and nothing
     diverged; otherwise keep the start where it was and cut its learning rate."""
@@ -1316,7 +1317,7 @@ def _relay_impl(problem: Problem, tests: _RelayTest, key, *, steps: int):
 
 
 # A baseline runs once per result: compile time is what counts (see _FAST_COMPILE).
-_relay_jit = jax.jit(_relay_impl, static_argnames=("steps",), compiler_options=_FAST_COMPILE)
+_relay_jit = jit(_relay_impl, static_argnames=("steps",), compiler_options=_FAST_COMPILE)
 
 
 class RelayResult(NamedTuple):

@@ -24,6 +24,7 @@ import numpy as np
 
 from lagrax.control import Trajectory
 from lagrax.dynamics import Chain, mjx_model, mjx_rollout
+from lagrax.dynamics._compile import jit
 from lagrax.optimize.cost import trajectory_cost
 from lagrax.optimize.tune import (
     _FAST_COMPILE,
@@ -173,7 +174,7 @@ def _replay_impl(problem, gains_batch, models, *, integrator, substeps):
 
 
 # A replay runs once per result, so compile time is what the user waits for (see tune.py).
-_replay_jit = jax.jit(
+_replay_jit = jit(
     _replay_impl, static_argnames=("integrator", "substeps"), compiler_options=_FAST_COMPILE
 )
 
