@@ -35,8 +35,9 @@ Compiler options: every program compiles with lagrax's `COMPILER_OPTIONS` (XLA's
 math with NaN, infinity, division and functions honoured: `lagrax.dynamics._compile`). lagrax's
 own entry points use them; the programs this script jits itself (lagrax-q, lagrax-qc, MJX, the
 gradients) pass them, as the docs tell users who jit lagrax code to. MJX gets the same
-options: on the CPU they make its rollouts 1.1x faster and lagrax's 1.3-2x
-(`bench_fast_math.py` measures both with and without them).
+options: on the CPU they made its rollouts 1.04-1.10x faster, lagrax's in scalars 1.3-2.7x
+and its stacked arm6 programs 0.95-1.05x (`bench_fast_math.py` measures both with and
+without them).
 
 XLA_FLAGS: on CPU, MJX on chains of 5+ bodies is 10-100x slower with XLA's fusion emitters
 (jax >= 0.7; jax issue 33761, mujoco issue 2957). Every engine runs twice, in separate worker
