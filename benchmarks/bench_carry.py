@@ -76,18 +76,9 @@ def main() -> None:
         fns[name] = functools.partial(fn, *args_)
     module._joints_apart = joints_apart
 
-    def difference(a, b):  # relative, of the largest entry; flags and steps must be equal
-        if not np.issubdtype(a.dtype, np.floating):
-            return 0.0 if np.array_equal(a, b) else float("inf")
-        return float(np.max(np.abs(a - b)) / max(float(np.max(np.abs(a))), 1e-30))
-
-    diff = max(difference(a, b) for a, b in zip(*results.values(), strict=True))
-    best = dict.fromkeys(fns, float("inf"))
-    for _ in range(args.rounds):
-        for name, fn in fns.items():
-            start = time.perf_counter()
-            jax.block_until_ready(fn())
-            best[name] = min(best[name], time.perf_counter() - start)
+    pairs = zip(*results.values(), strict=True)
+    diff = max(br._relative_difference(a, b) for a, b in pairs)
+    best = br._best_times(fns, args.rounds)
     print(f"{args.model} ({args.form}), {args.what}, B = {args.batch}, {args.steps} cycles, "
           f"float32, best of {args.rounds}; largest relative difference {diff:.2g}")  # fmt: skip
     for name, t in best.items():

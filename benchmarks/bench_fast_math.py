@@ -75,18 +75,7 @@ def main() -> None:
             results[name, label] = [np.asarray(x) for x in out]
             fns[name, label] = functools.partial(compiled, *fun_args)
 
-    best = dict.fromkeys(fns, float("inf"))
-    for _ in range(args.rounds):
-        for key, fn in fns.items():
-            start = time.perf_counter()
-            jax.block_until_ready(fn())
-            best[key] = min(best[key], time.perf_counter() - start)
-
-    def difference(a, b):  # relative, of the largest entry; flags must be equal
-        if not np.issubdtype(a.dtype, np.floating):
-            return 0.0 if np.array_equal(a, b) else float("inf")
-        return float(np.max(np.abs(a - b)) / max(float(np.max(np.abs(a))), 1e-30))
-
+    best = br._best_times(fns, args.rounds)
     print(f"{args.model} ({args.form}), {args.what}, B = {args.batch}, {args.steps} cycles, "
           f"float32, best of {args.rounds}, {jax.devices()[0].device_kind}")  # fmt: skip
     print("| program | plain | with COMPILER_OPTIONS | faster by | XLA compile s | difference |")
@@ -100,7 +89,7 @@ def main() -> None:
         else:
             cells = [f"{args.batch * args.steps / t / 1e6:.2f}M steps/s" for t in (plain, opt)]
         diff = max(
-            difference(a, b)
+            br._relative_difference(a, b)
             for a, b in zip(results[name, "plain"], results[name, "options"], strict=True)
         )
         compiles = f"{compile_s[name, 'plain']:.1f}; {compile_s[name, 'options']:.1f}"

@@ -159,6 +159,30 @@ def _time(fn, repeats: int):
     return first, best
 
 
+def _best_times(fns: dict, rounds: int) -> dict:
+    """{key: best seconds} of no-argument functions timed in interleaved rounds (A B C A B C
+    ...), so that a load change on a shared machine hits all of them alike."""
+    import jax
+
+    best = dict.fromkeys(fns, float("inf"))
+    for _ in range(rounds):
+        for key, fn in fns.items():
+            start = time.perf_counter()
+            jax.block_until_ready(fn())
+            best[key] = min(best[key], time.perf_counter() - start)
+    return best
+
+
+def _relative_difference(a, b) -> float:
+    """max |a - b| relative to a's largest entry; for flags and integers 0 if equal, else inf."""
+    import numpy as np
+
+    a, b = np.asarray(a), np.asarray(b)
+    if not np.issubdtype(a.dtype, np.floating):
+        return 0.0 if np.array_equal(a, b) else float("inf")
+    return float(np.max(np.abs(a - b)) / max(float(np.max(np.abs(a))), 1e-30))
+
+
 def _program(
     engine: str,
     model: str,
@@ -261,7 +285,7 @@ def _worker_rollouts(spec: dict) -> None:
     device = str(jax.devices()[0])
     previous = {}  # engine -> (B, run seconds) of its last measured batched size
     for B in spec["batches"]:
-        fns, firsts, best, repeats = {}, {}, {}, spec["repeats"]
+        fns, firsts, repeats = {}, {}, spec["repeats"]
         for engine in spec["engines"]:
             keys = ("model", "fusion", "dtype", "integrator", "steps", "unroll")
             base = {k: spec[k] for k in keys}
@@ -291,12 +315,7 @@ def _worker_rollouts(spec: dict) -> None:
             out = jax.block_until_ready(fn())
             firsts[engine] = (time.perf_counter() - start, out, base)
             fns[engine] = fn
-            best[engine] = float("inf")
-        for _ in range(repeats):
-            for engine, fn in fns.items():
-                start = time.perf_counter()
-                jax.block_until_ready(fn())
-                best[engine] = min(best[engine], time.perf_counter() - start)
+        best = _best_times(fns, repeats)
         for engine, (first, (q, diverged), base) in firsts.items():
             run = best[engine]
             _emit(
@@ -362,16 +381,12 @@ def _worker_grads(spec: dict) -> None:
     fns = {k: jax.jit(f, compiler_options=COMPILER_OPTIONS) for k, f in fns.items()}
     base = {k: spec[k] for k in ("model", "fusion", "dtype", "integrator", "steps", "B", "unroll")}
     base.update(engine="lagrax", device=str(jax.devices()[0]), params=3 * n_dof)
-    firsts, best = {}, {}
+    firsts = {}
     for name, fn in fns.items():
         start = time.perf_counter()
         jax.block_until_ready(fn(gains))
-        firsts[name], best[name] = time.perf_counter() - start, float("inf")
-    for _ in range(spec["repeats"]):  # interleaved, so that the ratios survive load changes
-        for name, fn in fns.items():
-            start = time.perf_counter()
-            jax.block_until_ready(fn(gains))
-            best[name] = min(best[name], time.perf_counter() - start)
+        firsts[name] = time.perf_counter() - start
+    best = _best_times({k: functools.partial(f, gains) for k, f in fns.items()}, spec["repeats"])
     for name in fns:
         _emit(
             dict(
