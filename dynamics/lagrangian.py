@@ -442,7 +442,7 @@ def forward_dynamics(system, q, qd, tau) -> jax.Array:
     return _forward_dynamics(system, q, qd, _checks.vector(system, tau, "tau"))
 
 
-@jax.jit  # always called inside a lagrax program (no compiler options: `_compile`)
+@jax.jit  # plain: only ever called inside another jit, where JAX refuses compiler options
 def _forward(system, q, qd, tau):
     """$\\ddot q$ and M's Cholesky factor (which the derivative rule below reuses).
 
