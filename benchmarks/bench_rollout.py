@@ -35,7 +35,7 @@ Compiler options: every program compiles with lagrax's `COMPILER_OPTIONS` (XLA's
 math with NaN, infinity, division and functions honoured: `lagrax.dynamics._compile`). lagrax's
 own entry points use them; the programs this script jits itself (lagrax-q, lagrax-qc, MJX, the
 gradients) pass them, as the docs tell users who jit lagrax code to. MJX gets the same
-options: on the CPU they made its rollouts 1.04-1.10x faster, lagrax's in scalars 1.3-2.7x
+options: on the CPU they made its rollouts 1.04-1.10x faster, lagrax's in scalars 1.1-2.7x
 and its stacked arm6 programs 0.95-1.05x (`bench_fast_math.py` measures both with and
 without them).
 
