@@ -37,6 +37,8 @@ def _programs(args) -> dict:
             "reverse, checkpoint=1": jax.grad(functools.partial(cost, checkpoint=1)),
             "forward": jax.jacfwd(cost),
         }
+        if args.no_forward:
+            del funs["forward"]
         return {k: (jax.jit(f).lower(gains), (gains,)) for k, f in funs.items()}
     out = {}
     for engine in ("lagrax-qc", "mjx"):
@@ -65,8 +67,6 @@ def main() -> None:
 
     fns, results, compile_s = {}, {}, {}
     for name, (lowered, fun_args) in _programs(args).items():
-        if args.no_forward and name == "forward":
-            continue
         for label, options in (("plain", None), ("options", COMPILER_OPTIONS)):
             start = time.perf_counter()
             compiled = lowered.compile(options)
