@@ -31,14 +31,9 @@ def _programs(args) -> dict:
         cost, gains, _ = br._gain_cost(
             args.model, "float32", args.batch, args.steps, "euler", 1, args.form
         )
-        funs = {
-            "rollout cost": cost,
-            "reverse": jax.grad(cost),
-            "reverse, checkpoint=1": jax.grad(functools.partial(cost, checkpoint=1)),
-            "forward": jax.jacfwd(cost),
-        }
+        funs = br._gain_programs(cost)
         if args.no_forward:
-            del funs["forward"]
+            del funs["grad forward"]
         return {k: (jax.jit(f).lower(gains), (gains,)) for k, f in funs.items()}
     out = {}
     for engine in ("lagrax-qc", "mjx"):

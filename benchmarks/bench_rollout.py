@@ -358,6 +358,19 @@ def _gain_cost(
     return cost, pid.gains, chain.n_dof
 
 
+def _gain_programs(cost) -> dict:
+    """{name: function of the gains}: the rollout cost and its gradient three ways."""
+    import jax
+
+    return {
+        "rollout cost": cost,
+        "grad reverse": jax.grad(cost),
+        # every cycle rematerialised: only the carry is stored, the backward loop recomputes
+        "grad reverse, checkpoint=1": jax.grad(functools.partial(cost, checkpoint=1)),
+        "grad forward": jax.jacfwd(cost),
+    }
+
+
 def _worker_grads(spec: dict) -> None:
     jax = _setup(spec)
     cost, gains, n_dof = _gain_cost(
@@ -372,13 +385,8 @@ def _worker_grads(spec: dict) -> None:
     from lagrax.dynamics import COMPILER_OPTIONS
 
     fns = {
-        "rollout cost": cost,
-        "grad reverse": jax.grad(cost),
-        # every cycle rematerialised: only the carry is stored, the backward loop recomputes
-        "grad reverse, checkpoint=1": jax.grad(functools.partial(cost, checkpoint=1)),
-        "grad forward": jax.jacfwd(cost),
+        k: jax.jit(f, compiler_options=COMPILER_OPTIONS) for k, f in _gain_programs(cost).items()
     }
-    fns = {k: jax.jit(f, compiler_options=COMPILER_OPTIONS) for k, f in fns.items()}
     base = {k: spec[k] for k in ("model", "fusion", "dtype", "integrator", "steps", "B", "unroll")}
     base.update(engine="lagrax", device=str(jax.devices()[0]), params=3 * n_dof)
     firsts = {}
