@@ -22,11 +22,13 @@ leaves and the initial state. Reverse mode through `lax.scan` stores every step'
 `checkpoint=c` splits the horizon into chunks of c steps rematerialised in the backward pass
 (`jax.checkpoint`), so memory falls from O(T) step residuals to O(T/c) carries plus O(c)
 residuals; $c \\approx \\sqrt{T}$ is the usual choice (see benchmarks/RESULTS-rollout.md for the
-measured memory of a 10,000-step gradient). `checkpoint=1` stores only the carry and recomputes
-each cycle in the backward loop: it can also be the faster gradient where storing a cycle's
-many small residuals costs more than recomputing it (the two-link arm on the CPU: 3.7x the
-rollout instead of 4.5x; on an H100 both arms, 5.9x instead of 11.3x and 7.0x instead of
-10.3x), not where arithmetic dominates (the 6-joint arm on the CPU: 3.2x instead of 2.7x).
+measured memory of a 10,000-step gradient). The chunks keep each cycle's forward dynamics
+(qdd and M's factor) and recompute the rest. `checkpoint=1` stores only the carry and those
+and recomputes each cycle in the backward loop: it can also be the faster gradient, where
+storing a cycle's many small residuals costs more than recomputing it (on the CPU, B = 256,
+session 21: the two-link arm 3.4x the rollout instead of 5.6x, the 6-joint arm 2.2x instead of
+2.8x; on an H100 both arms, before the forward dynamics were kept: 5.9x instead of 11.3x and
+7.0x instead of 10.3x).
 Forward mode (`jax.jvp`, `jax.jacfwd`) needs no checkpointing and is cheaper for a handful of
 gains (on an H100: 1.5x for the two-link arm's 6 gains, 3.4x for the 6-joint arm's 18).
 
@@ -51,7 +53,7 @@ from lagrax.control import integrators
 from lagrax.control.reference import as_reference
 from lagrax.dynamics._checks import check_finite
 from lagrax.dynamics._compile import jit
-from lagrax.dynamics.lagrangian import _split
+from lagrax.dynamics.lagrangian import _SAVED, _split
 
 __all__ = ["Trajectory", "rollout", "batch_rollout", "broadcast_batch", "BATCHABLE"]
 
@@ -367,7 +369,16 @@ def _advance(system, controller, reference, carry: _Carry, k0, cfg: _Config, ste
 
     # Chunks of c steps, each rematerialised in the backward pass: the outer scan stores one
     # carry per chunk, the inner scan's residuals live only while its chunk is differentiated.
-    @functools.partial(jax.checkpoint, prevent_cse=False)
+    # Of those residuals the forward dynamics' qdd and factor of M are kept
+    # (`lagrangian._SAVED`), which the backward pass would otherwise recompute (M, h and the
+    # factorisation) only for the derivative rule to reuse them: n + n(n + 1)/2 numbers per
+    # cycle and rollout. Measured on the CPU (B = 256, 1,000 cycles, float32, paired medians,
+    # session 21): arm6's `checkpoint=1` gradient 1.42x faster (2.19x its rollout instead of
+    # 2.99x) and compiled in 14.0 s instead of 18.5; the two-link arm's 0.94x (within the
+    # host's noise).
+    policy = jax.checkpoint_policies.save_only_these_names(_SAVED)
+
+    @functools.partial(jax.checkpoint, prevent_cse=False, policy=policy)
     def chunk(parts, ks_chunk):
         return jax.lax.scan(cycle, parts, ks_chunk, unroll=cfg.unroll)
 

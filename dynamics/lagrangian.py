@@ -39,6 +39,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+from jax.ad_checkpoint import checkpoint_name
 
 from lagrax.dynamics import _checks, chain
 
@@ -473,6 +474,10 @@ def _forward_in_mesh_context(system, q, qd, tau):
         return _forward(system, q, qd, tau)
 
 
+# The name of the forward dynamics' (qdd, factor of M) for `jax.checkpoint` policies.
+_SAVED = "lagrax_forward_dynamics"
+
+
 @jax.custom_jvp
 def _forward_dynamics(system, q, qd, tau):
     return _forward_in_mesh_context(system, q, qd, tau)[0]
@@ -492,9 +497,13 @@ def _forward_dynamics_jvp(primals, tangents):
     mode and, transposed, in reverse mode. Only the inputs whose tangents are not symbolic
     zeros are differentiated (`symbolic_zeros=True`), so a gradient with respect to a
     controller's gains pushes no tangent through the system's parameters.
+
+    The primal's qdd and factor are named `_SAVED` (`jax.ad_checkpoint.checkpoint_name`),
+    so that a `jax.checkpoint` with `save_only_these_names(_SAVED)` stores them rather
+    than recomputing M, h and the factor in the backward pass (`rollout`'s `checkpoint`).
     """
     system, q, qd, tau = primals
-    qdd, factor = _forward_in_mesh_context(system, q, qd, tau)
+    qdd, factor = checkpoint_name(_forward_in_mesh_context(system, q, qd, tau), _SAVED)
     leaves, tree = jax.tree_util.tree_flatten((system, q, qd))
     dots = jax.tree_util.tree_leaves(tangents[:3], is_leaf=_is_zero)
     live = [i for i, d in enumerate(dots) if not _is_zero(d)]

@@ -257,6 +257,30 @@ def test_forward_and_reverse_mode_agree():
     np.testing.assert_allclose(jax.jacfwd(f)(q, qd, tau), jax.jacrev(f)(q, qd, tau), atol=1e-10)
 
 
+def _saved_by(policy, capsys) -> list[str]:
+    """The residuals that `jax.checkpoint(..., policy)` of a squared forward dynamics stores
+    beyond its constants and arguments, as `print_saved_residuals` reports them."""
+    arm = planar_two_link()
+
+    def f(q, qd, tau):
+        return jnp.sum(forward_dynamics(arm, q, qd, tau) ** 2)
+
+    capsys.readouterr()
+    jax.ad_checkpoint.print_saved_residuals(
+        jax.checkpoint(f, policy=policy), jnp.ones(2), jnp.ones(2), jnp.ones(2)
+    )
+    lines = capsys.readouterr().out.splitlines()
+    return [line.split()[0] for line in lines if "constant" not in line and "argument" not in line]
+
+
+def test_a_checkpoint_can_keep_the_forward_dynamics_and_factor(capsys):
+    # What rollout's checkpointed chunks keep (lagrangian._SAVED): qdd (2,) and M's Cholesky
+    # factor of the 2x2 mass matrix (3 numbers), not recomputed in the backward pass.
+    keep = jax.checkpoint_policies.save_only_these_names(lagrangian._SAVED)
+    assert sorted(_saved_by(keep, capsys)) == ["f64[2]", "f64[]", "f64[]", "f64[]"]
+    assert _saved_by(jax.checkpoint_policies.nothing_saveable, capsys) == []
+
+
 def _quadratic_lagrangian(q, qd, p):
     """A 13-DoF system (beyond the unrolled Cholesky solve) with a configuration-dependent
     mass matrix, cheap to compile: M = diag(p) + 0.1 (1 + cos q) (1 + cos q)^T."""
