@@ -374,8 +374,9 @@ def _advance(system, controller, reference, carry: _Carry, k0, cfg: _Config, ste
     # factorisation) only for the derivative rule to reuse them: n + n(n + 1)/2 numbers per
     # cycle and rollout. Measured on the CPU (B = 256, 1,000 cycles, float32, paired medians,
     # session 21): arm6's `checkpoint=1` gradient 1.42x faster (2.19x its rollout instead of
-    # 2.99x) and compiled in 14.0 s instead of 18.5; the two-link arm's 0.94x (within the
-    # host's noise).
+    # 2.99x) and compiled in 14.0 s instead of 18.5; the two-link arm's 0.92-0.97x in three
+    # runs (B = 256 and 1024, both orders of compilation): its scalar-form dynamics fuse into
+    # a few loops, which cost less to recompute than the stores.
     policy = jax.checkpoint_policies.save_only_these_names(_SAVED)
 
     @functools.partial(jax.checkpoint, prevent_cse=False, policy=policy)
