@@ -150,9 +150,9 @@ def _split(x):
     slices transpose to n zero-padded (n,) arrays and their sum. In the compiled backward
     cycle of a batched rollout's gain gradient that is fewer loops over the batch (CPU, B =
     1024, with the rollout's carry split alike: two-link 42 -> 37 with `checkpoint=1`, 29 ->
-    24 without; arm6 287 -> 267); the forward cycles and the results are unchanged. Run
-    times moved by less than the 2-core host's noise (two-link gradients 0.97-1.03x, session
-    20, benchmarks/RESULTS-rollout.md)."""
+    24 without; arm6 287 -> 267); the forward cycles and the results are unchanged (two
+    processes, session 21). Its effect on run times is not measured: session 20's A/B timed
+    one program against itself (benchmarks/RESULTS-rollout.md)."""
     return tuple(jnp.squeeze(part, 0) for part in jax.lax.split(x, [1] * x.shape[0]))
 
 
