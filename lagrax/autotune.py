@@ -101,7 +101,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g = parser.add_argument_group("simulation")
     _options.add_simulation(g, steps=1000)
     g.add_argument(
-        "--checkpoint", type=int, help="jax.checkpoint chunk (cycles) for long horizons' memory"
+        "--checkpoint",
+        type=int,
+        default=1,
+        help="jax.checkpoint chunk (cycles) of the gain gradient (default 1: each cycle "
+        "recomputed in the backward pass, the faster gradient; 0: store every cycle)",
     )
     g = parser.add_argument_group("cost")
     g.add_argument("--cost", choices=("mse", "iae", "itae"), default="mse", help="tracking term")
@@ -206,8 +210,8 @@ def _check(args) -> dict:
         v = getattr(args, name)
         if not (math.isfinite(v) and v >= 0):
             raise UsageError(f"--{name.replace('_', '-')} must be a weight >= 0, got {v}")
-    if args.checkpoint is not None and args.checkpoint < 1:
-        raise UsageError(f"--checkpoint must be >= 1 cycles, got {args.checkpoint}")
+    if args.checkpoint < 0:
+        raise UsageError(f"--checkpoint must be >= 1 cycles, or 0 for none, got {args.checkpoint}")
     if args.init == "gains" and None in (args.kp, args.ki, args.kd):
         raise UsageError("--init gains needs --kp, --ki and --kd")
     from lagrax.optimize.tune import _parse_robust
@@ -344,7 +348,7 @@ def build(args):
             cost=cost,
             integrator=args.integrator,
             substeps=args.substeps,
-            checkpoint=args.checkpoint,
+            checkpoint=args.checkpoint or None,
             robust=args.robust,
         )
     except ValueError as e:

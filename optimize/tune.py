@@ -37,8 +37,13 @@ gains, cost weights, scenarios, limits or reference reuse a compiled program (sa
 options); a different plant (other link masses, say) compiles anew, and an equal one reuses
 it (`make_problem(..., constant_plant=False)` passes it as an argument instead).
 
-Long horizons: reverse mode through the rollout's `lax.scan` stores every step;
-`checkpoint=c` (as in `lagrax.control.rollout`) bounds that memory. Gradient norms are
+Gradients are taken in reverse mode through the rollout with `checkpoint=1` by default (as in
+`lagrax.control.rollout`): each cycle stores its carry and forward dynamics and is recomputed
+in the backward pass. On the CPU that was the faster gradient for both shipped arms (session
+21, B = 256: 3.4x and 2.2x the rollout instead of 5.6x and 2.8x), and the programs that only
+simulate run as fast with it (two-link 1.02x, arm6 0.90x the time; session 22).
+`lagrax autotune`'s default run, mostly compilation, was 1.01-1.18x faster end to end (four
+pairs of runs). `checkpoint=None` stores every cycle's residuals instead. Gradient norms are
 recorded in the history: a horizon long enough to make the closed loop chaotic shows up as
 norms growing by orders of magnitude, and global-norm clipping keeps the steps bounded.
 """
@@ -352,7 +357,7 @@ class Problem:
         cost: the `Cost` weights.
         steps: control cycles T per rollout.
         integrator: "euler" or "rk4"; substeps: physics steps per cycle.
-        checkpoint: None or the rollout's `jax.checkpoint` chunk length.
+        checkpoint: the rollout's `jax.checkpoint` chunk length (1 by default), or None.
         robust: "mean", "worst" or "cvar:ALPHA".
         bound: the rollout's divergence bound on |q|, |qd|.
         constant_plant: compile `system` into the tuner's programs as constants (see
@@ -369,7 +374,7 @@ class Problem:
     steps: int
     integrator: str = "euler"
     substeps: int = 1
-    checkpoint: int | None = None
+    checkpoint: int | None = 1
     robust: str = "mean"
     bound: float = 1e4
     constant_plant: bool = True
@@ -411,7 +416,7 @@ def make_problem(
     cost: Cost | None = None,
     integrator: str = "euler",
     substeps: int = 1,
-    checkpoint: int | None = None,
+    checkpoint: int | None = 1,
     robust: str = "mean",
     bound: float = 1e4,
     constant_plant: bool = True,
@@ -432,7 +437,10 @@ def make_problem(
         steps: control cycles T >= 2.
         scenarios: `Scenarios` (default: one nominal scenario with key 0).
         cost: `Cost` weights (default `Cost()`, MSE tracking only).
-        integrator, substeps, checkpoint, bound: as in `lagrax.control.rollout`.
+        integrator, substeps, bound: as in `lagrax.control.rollout`.
+        checkpoint: the rollout's `jax.checkpoint` chunk length for the gain gradient (default
+            1: every cycle recomputed in the backward pass, the faster gradient); None stores
+            every cycle's residuals.
         robust: "mean", "worst" or "cvar:ALPHA".
         constant_plant: compile the plant into the programs of `tune_gains`, `evaluate` and
             `random_search` as constants, so XLA folds the zeros and ones of its frames and

@@ -120,6 +120,7 @@ def test_ctrl_c_keeps_the_best_and_writes(tmp_path, monkeypatch, cli_args):
         (["--bounds", "1"], "--bounds"),
         (["--mjx", "coarse"], "--mjx"),
         (["--torque-limit", "1,2,3"], "--torque-limit"),
+        (["--checkpoint", "-1"], "--checkpoint"),
     ],
 )
 def test_bad_options_exit_2(argv, message, capsys, tmp_path):
@@ -140,4 +141,16 @@ def test_cli_problem_matches_the_fixture(cli_problem):
     problem, info = cli_problem
     assert problem.steps == 150 and problem.batch == 2 and info["system_name"] == "two-link"
     assert problem.scenarios.payload is not None and problem.controller.max_delay == 1
+    assert problem.checkpoint == 1  # the tuner's default: each cycle recomputed in reverse mode
+
+
+def test_checkpoint_0_stores_every_cycle(cli_args):
+    import argparse
+
+    from lagrax import autotune
+
+    parser = argparse.ArgumentParser()
+    autotune.add_arguments(parser)
+    problem, _ = autotune.build(parser.parse_args([*cli_args, "--checkpoint", "0"]))
+    assert problem.checkpoint is None
     assert jax.tree_util.tree_structure(problem) is not None
