@@ -42,10 +42,11 @@ Gradients are taken in reverse mode through the rollout with `checkpoint=1` by d
 in the backward pass. On the CPU that was the faster gradient for both shipped arms (session
 21, B = 256: 3.4x and 2.2x the rollout instead of 5.6x and 2.8x), and the programs that only
 simulate run as fast with it (two-link 1.02x, arm6 0.90x the time; session 22).
-`lagrax autotune`'s default run, mostly compilation, was 1.01-1.18x faster end to end (four
-pairs of runs). `checkpoint=None` stores every cycle's residuals instead. Gradient norms are
-recorded in the history: a horizon long enough to make the closed loop chaotic shows up as
-norms growing by orders of magnitude, and global-norm clipping keeps the steps bounded.
+`lagrax autotune` end to end, which is mostly compilation, was 1.01-1.18x faster on the
+two-link arm (four pairs of runs) and 0.92-1.18x on arm6 (two pairs). `checkpoint=None`
+stores every cycle's residuals instead. Gradient norms are recorded in the history: a horizon
+long enough to make the closed loop chaotic shows up as norms growing by orders of magnitude,
+and global-norm clipping keeps the steps bounded.
 """
 
 import dataclasses
