@@ -105,7 +105,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=int,
         default=1,
         help="jax.checkpoint chunk (cycles) of the gain gradient (default 1: each cycle "
-        "recomputed in the backward pass, the faster gradient; 0: store every cycle)",
+        "recomputed in the backward pass, the faster gradient on a CPU; 0: store every cycle)",
     )
     g = parser.add_argument_group("cost")
     g.add_argument("--cost", choices=("mse", "iae", "itae"), default="mse", help="tracking term")

@@ -41,7 +41,9 @@ Gradients are taken in reverse mode through the rollout with `checkpoint=1` by d
 `lagrax.control.rollout`): each cycle stores its carry and forward dynamics and is recomputed
 in the backward pass. On the CPU that was the faster gradient for both shipped arms (session
 21, B = 256: 3.4x and 2.2x the rollout instead of 5.6x and 2.8x), and the programs that only
-simulate run as fast with it (two-link 1.02x, arm6 0.90x the time; session 22).
+simulate run as fast with it (two-link 1.02x, arm6 0.90x the time; session 22). On an H100
+it is the faster reverse gradient for the two-link arm (3.5x against 5.7x) and 8% slower for
+arm6 (5.2x against 4.8x).
 `lagrax autotune` end to end, which is mostly compilation, was 1.01-1.18x faster on the
 two-link arm (four pairs of runs) and 0.92-1.18x on arm6 (two pairs). `checkpoint=None`
 stores every cycle's residuals instead. Gradient norms are recorded in the history: a horizon
@@ -440,8 +442,8 @@ def make_problem(
         cost: `Cost` weights (default `Cost()`, MSE tracking only).
         integrator, substeps, bound: as in `lagrax.control.rollout`.
         checkpoint: the rollout's `jax.checkpoint` chunk length for the gain gradient (default
-            1: every cycle recomputed in the backward pass, the faster gradient); None stores
-            every cycle's residuals.
+            1: every cycle recomputed in the backward pass, the faster gradient on a CPU);
+            None stores every cycle's residuals.
         robust: "mean", "worst" or "cvar:ALPHA".
         constant_plant: compile the plant into the programs of `tune_gains`, `evaluate` and
             `random_search` as constants, so XLA folds the zeros and ones of its frames and

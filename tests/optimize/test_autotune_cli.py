@@ -141,6 +141,7 @@ def test_cli_problem_matches_the_fixture(cli_problem):
     problem, info = cli_problem
     assert problem.steps == 150 and problem.batch == 2 and info["system_name"] == "two-link"
     assert problem.scenarios.payload is not None and problem.controller.max_delay == 1
+    assert jax.tree_util.tree_structure(problem) is not None
     assert problem.checkpoint == 1  # the tuner's default: each cycle recomputed in reverse mode
 
 
@@ -153,4 +154,3 @@ def test_checkpoint_0_stores_every_cycle(cli_args):
     autotune.add_arguments(parser)
     problem, _ = autotune.build(parser.parse_args([*cli_args, "--checkpoint", "0"]))
     assert problem.checkpoint is None
-    assert jax.tree_util.tree_structure(problem) is not None
