@@ -517,7 +517,7 @@ class ConsistentFit:
 
 
 @functools.partial(jit, static_argnames=("n_dof", "friction", "steps", "solver"))
-def _minimise(theta0, G, b, c, prior, weight, *, n_dof, friction, steps, solver):
+def _minimise(theta0, R, y, r0, prior, weight, *, n_dof, friction, steps, solver):
     def to_pi(theta):
         pi = _theta_to_pi(theta, n_dof)
         if friction:  # friction coefficients >= 0 through a softplus
@@ -526,8 +526,8 @@ def _minimise(theta0, G, b, c, prior, weight, *, n_dof, friction, steps, solver)
 
     def loss(theta):
         pi = to_pi(theta)
-        d = pi - prior
-        return pi @ G @ pi - 2.0 * b @ pi + c + weight * jnp.dot(d, d)
+        d, r = pi - prior, R @ pi - y
+        return jnp.dot(r, r) + r0 + weight * jnp.dot(d, d)
 
     if solver == "lbfgs":
         opt = optax.lbfgs()
@@ -576,7 +576,7 @@ def fit_consistent(
     + \\lambda |\\pi(\\theta) - \\pi_0|^2$ with $S = \\mathrm{diag}$ of the per-joint torque
     standard deviations (so every joint counts alike) and a small pull $\\lambda$ to the prior
     $\\pi_0$ that fixes the directions the data leave free. Because $\\tau = Y\\pi$ exactly, the
-    loss is a quadratic in $\\pi$ built once from the Gram matrix of the stacked regressor:
+    loss is a quadratic in $\\pi$ built once from a QR factorisation of the stacked regressor:
     this is the inverse-dynamics loss, at a cost independent of N per iteration.
 
     Args:
@@ -584,10 +584,10 @@ def fit_consistent(
             initial guess).
         dataset: the samples.
         init: (p,) initial parameters. Default: the minimiser of the same loss without the
-            physical constraint (least squares on the Gram matrix, pulled to the prior in the
-            directions the data leave free), friction raised to at least 0.01 so that the
-            softplus starts where it has slope. A non-physical guess is lifted to the nearest
-            physical one.
+            physical constraint (least squares on the factorised regressor, pulled to the
+            prior in the directions the data leave free), friction raised to at least 0.01 so
+            that the softplus starts where it has slope. A non-physical guess is lifted to the
+            nearest physical one.
         friction: fit viscous and Coulomb friction too (kept >= 0 by a softplus); otherwise
             the chain's own friction is known and subtracted from the torques.
         prior: (p,) $\\pi_0$ (default `init` if given, else the chain's own parameters).
@@ -615,8 +615,13 @@ def fit_consistent(
     s = jnp.std(tau, axis=0) + 1e-12
     Ws = (W.reshape(dataset.n_samples, n, p) / s[None, :, None]).reshape(-1, p)
     Ts = (tau / s).reshape(-1)
-    N = dataset.n_samples
-    G, b, c = Ws.T @ Ws / N, Ws.T @ Ts / N, Ts @ Ts / N
+    # The loss |A pi - t|^2 / N from one QR factorisation of [A t] / sqrt(N): |R pi - y|^2 + r0,
+    # with (R, y) its first p rows and r0 the squared residual nothing in A explains. Summing
+    # squares of the p residuals keeps the loss accurate near a zero-residual optimum, where the
+    # Gram form pi G pi - 2 b pi + c cancels terms of order 1 to a loss of order 1e-8 (and an
+    # L-BFGS line search on those noisy values stepped 2% uphill: session 22).
+    Rt = jnp.linalg.qr(jnp.column_stack([Ws, Ts]) / np.sqrt(dataset.n_samples), mode="r")
+    R, y, r0 = Rt[:p, :p], Rt[:p, p], Rt[p, p] ** 2
     if init is None:
         # The minimiser of the same quadratic without the physical constraint:
         # (G + lambda I)(pi - pi_0) = b - G pi_0 (a p x p least-squares solve; the minimum-norm
@@ -624,9 +629,10 @@ def fit_consistent(
         # point. Where it is physical the fit starts at the optimum, otherwise close to it.
         # (From the chain's own parameters L-BFGS crawls along the loss's ill-conditioned
         # directions: 2,000 steps left a viscous coefficient 24% off on a 3-link arm.)
-        Gn = np.asarray(G, np.float64)
+        Rn, yn = np.asarray(R, np.float64), np.asarray(y, np.float64)
+        Gn = Rn.T @ Rn
         A = Gn + prior_weight * np.eye(p)
-        step, *_ = np.linalg.lstsq(A, np.asarray(b, np.float64) - Gn @ prior, rcond=1e-12)
+        step, *_ = np.linalg.lstsq(A, Rn.T @ yn - Gn @ prior, rcond=1e-12)
         init = prior + step
         init[10 * n :] = np.maximum(init[10 * n :], 0.01)  # where the softplus has slope
     floor = 1e-6 * max(float(np.abs(init[: 10 * n]).max()), 1.0)
@@ -636,9 +642,9 @@ def fit_consistent(
     dtype = W.dtype
     theta, pi, history = _minimise(
         jnp.asarray(theta0, dtype),
-        G,
-        b,
-        c,
+        R,
+        y,
+        r0,
         jnp.asarray(prior, dtype),
         jnp.asarray(prior_weight, dtype),
         n_dof=n,
