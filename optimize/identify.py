@@ -621,6 +621,7 @@ def fit_consistent(
     # Gram form pi G pi - 2 b pi + c cancels terms of order 1 to a loss of order 1e-8 (and an
     # L-BFGS line search on those noisy values stepped 2% uphill: session 22).
     Rt = jnp.linalg.qr(jnp.column_stack([Ws, Ts]) / np.sqrt(dataset.n_samples), mode="r")
+    Rt = jnp.pad(Rt, ((0, p + 1 - Rt.shape[0]), (0, 0)))  # fewer rows than p + 1: zeros
     R, y, r0 = Rt[:p, :p], Rt[:p, p], Rt[p, p] ** 2
     if init is None:
         # The minimiser of the same quadratic without the physical constraint:

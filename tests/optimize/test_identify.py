@@ -177,6 +177,26 @@ def test_consistent_fit_noise_free(arm, train, W, pi_true):
     assert fit.loss.min() < 1e-10 * fit.loss[0]
 
 
+@pytest.mark.parametrize("duration", [1.0, 0.05])  # 300 torque rows, and 15 (< 30 parameters)
+def test_consistent_fit_loss_is_the_normalised_torque_loss(arm, duration):
+    """The loss history (from one QR factorisation of the normalised regressor and torques)
+    is the docstring's loss: at the returned point it equals the loss computed from the
+    predicted torques, with noise (a residual no parameters explain) and with fewer torque
+    rows than parameters."""
+    ex = exciting_trajectory(3, seed=0, frequency=0.5)
+    ds = add_noise(
+        from_inverse_dynamics(arm, ex, duration=duration, dt=1e-2), jax.random.key(1), tau=0.1
+    )
+    fit = fit_consistent(arm, ds, steps=30)
+    s = np.std(np.asarray(ds.tau), axis=0) + 1e-12
+    residual = (np.asarray(predict_torque(arm, fit.pi, ds)) - np.asarray(ds.tau)) / s
+    prior = np.asarray(inertial_parameters(arm))
+    direct = np.mean(np.sum(residual**2, axis=1)) + 1e-8 * np.sum((fit.pi - prior) ** 2)
+    np.testing.assert_allclose(fit.loss.min(), direct, rtol=1e-9, atol=1e-14)
+    if duration == 1.0:
+        assert direct > 1e-4  # the noise leaves a residual: the constant term is tested too
+
+
 def test_consistent_fit_default_start_and_adam(arm, train, W, pi_true):
     """The default start (the unconstrained minimiser, lifted to physical) fits the noise-free
     data already; both solvers keep the best point they evaluate, so a few steps return the
