@@ -48,3 +48,12 @@ def cli_problem():
     from lagrax import autotune
 
     return autotune.build(parse())
+
+
+@pytest.fixture(scope="session")
+def build_cli():
+    """`build_cli(*extra)`: `(problem, info)` as `lagrax autotune` builds it from CLI_ARGS plus
+    the options `extra`."""
+    from lagrax import autotune
+
+    return lambda *extra: autotune.build(parse(extra))

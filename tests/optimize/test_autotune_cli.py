@@ -145,12 +145,6 @@ def test_cli_problem_matches_the_fixture(cli_problem):
     assert problem.checkpoint == 1  # the tuner's default: each cycle recomputed in reverse mode
 
 
-def test_checkpoint_0_stores_every_cycle(cli_args):
-    import argparse
-
-    from lagrax import autotune
-
-    parser = argparse.ArgumentParser()
-    autotune.add_arguments(parser)
-    problem, _ = autotune.build(parser.parse_args([*cli_args, "--checkpoint", "0"]))
+def test_checkpoint_0_stores_every_cycle(build_cli):
+    problem, _ = build_cli("--checkpoint", "0")
     assert problem.checkpoint is None
