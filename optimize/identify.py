@@ -624,10 +624,11 @@ def fit_consistent(
     Rt = jnp.pad(Rt, ((0, p + 1 - Rt.shape[0]), (0, 0)))  # fewer rows than p + 1: zeros
     R, y, r0 = Rt[:p, :p], Rt[:p, p], Rt[p, p] ** 2
     if init is None:
-        # The minimiser of the same quadratic without the physical constraint:
-        # (G + lambda I)(pi - pi_0) = b - G pi_0 (a p x p least-squares solve; the minimum-norm
-        # step where the data leave directions free), lifted below to the nearest physical
-        # point. Where it is physical the fit starts at the optimum, otherwise close to it.
+        # The minimiser of the same quadratic without the physical constraint, with
+        # G = R^T R and b = R^T y: (G + lambda I)(pi - pi_0) = b - G pi_0 (a p x p least-squares
+        # solve; the minimum-norm step where the data leave directions free), lifted below to
+        # the nearest physical point. Where it is physical the fit starts at the optimum,
+        # otherwise close to it.
         # (From the chain's own parameters L-BFGS crawls along the loss's ill-conditioned
         # directions: 2,000 steps left a viscous coefficient 24% off on a 3-link arm.)
         Rn, yn = np.asarray(R, np.float64), np.asarray(y, np.float64)
