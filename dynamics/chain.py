@@ -583,6 +583,20 @@ def _mv(A, x):
     return jnp.einsum("...ij,...j->...i", A, x)
 
 
+def _mtv(A, x):
+    """A^T x: (..., j, i), (..., j) -> (..., i)."""
+    if _elementwise():
+        return jnp.sum(A * x[..., :, None], axis=-2)
+    return jnp.einsum("...ji,...j->...i", A, x)
+
+
+def _dot(a, b):
+    """a . b: (..., i), (..., i) -> (...)."""
+    if _elementwise():
+        return jnp.sum(a * b, axis=-1)
+    return jnp.einsum("...i,...i->...", a, b)
+
+
 def _mm(A, B):
     """A B: (..., i, k), (..., k, j) -> (..., i, j)."""
     if _elementwise():
@@ -696,13 +710,13 @@ def joint_frames(chain: Chain) -> JointFrames:
             R, p = _frame_along(w), jnp.cross(w, v)
         else:
             R, p = _frame_along(v), p_home
-        R_link = R.T @ R_home  # link axes in the joint frame
+        R_link = _mm(R.T, R_home)  # link axes in the joint frame
         frames.append(
             (
-                R if R_prev is None else R_prev.T @ R,
-                p if p_prev is None else R_prev.T @ (p - p_prev),
-                R.T @ (p_home - p) + R_link @ chain.com[i],
-                R_link @ chain.inertia[i] @ R_link.T,
+                R if R_prev is None else _mm(R_prev.T, R),
+                p if p_prev is None else _mtv(R_prev, p - p_prev),
+                _mtv(R, p_home - p) + _mv(R_link, chain.com[i]),
+                _mm(_mm(R_link, chain.inertia[i]), R_link.T),
             )
         )
         R_prev, p_prev = R, p
@@ -710,8 +724,9 @@ def joint_frames(chain: Chain) -> JointFrames:
 
 
 class _Stacked:
-    """3-vectors as (3,) arrays and 3x3 matrices as (3, 3) arrays, products by einsum: few,
-    wide operations (the form for longer chains). A vector known to be zero at trace time (the
+    """3-vectors as (3,) arrays and 3x3 matrices as (3, 3) arrays, products in the backend's
+    form (`_mv`: einsum on the CPU, multiply-adds elsewhere): few, wide operations (the form
+    for longer chains). A vector known to be zero at trace time (the
     base at rest) is the Python 0.0, and costs nothing. Only static methods: a namespace that
     `lagrangian` is written against, as is `_Scalars`."""
 
@@ -748,15 +763,15 @@ class _Stacked:
 
     @staticmethod
     def dot(a, b):
-        return 0.0 if _is_zero(a) or _is_zero(b) else jnp.einsum("i,i->", a, b)
+        return 0.0 if _is_zero(a) or _is_zero(b) else _dot(a, b)
 
     @staticmethod
     def mv(A, x):
-        return 0.0 if _is_zero(x) else jnp.einsum("ij,j->i", A, x)
+        return 0.0 if _is_zero(x) else _mv(A, x)
 
     @staticmethod
     def mtv(A, x):
-        return 0.0 if _is_zero(x) else jnp.einsum("ji,j->i", A, x)
+        return 0.0 if _is_zero(x) else _mtv(A, x)
 
     @staticmethod
     def turned(R, c, s):

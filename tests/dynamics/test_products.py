@@ -1,8 +1,9 @@
 """The chain's small products have two forms (einsum on CPU, broadcast multiply-adds on other
-backends: `chain._ELEMENTWISE_PRODUCTS`) and its Lagrangian sweep two representations (stacked
-arrays, scalar components: the chain's `sweep_form`), chosen by backend and by chain length;
-each pair gives the same kinematics or dynamics, and the same parameter gradients. CI runs on CPU,
-so the GPU forms are checked here by forcing them."""
+backends: `chain._ELEMENTWISE_PRODUCTS`; the kinematics and the stacked sweep use them) and
+its Lagrangian sweep two representations (stacked arrays, scalar components: the chain's
+`sweep_form`), chosen by backend and by chain length; each pair gives the same kinematics or
+dynamics, and the same parameter gradients. CI runs on CPU, so the GPU forms are checked here
+by forcing them."""
 
 import jax
 import jax.numpy as jnp
@@ -39,13 +40,20 @@ def _close(a, b, rtol):
 
 
 def test_elementwise_products_equal_einsum(monkeypatch):
-    system = random_chain(6, seed=6)
-    q = jnp.asarray(np.random.default_rng(0).normal(size=(16, 6)))
+    # the kinematics, and the stacked sweep's dynamics (its joint frames and 3-vector
+    # products take the same two forms)
+    system = with_sweep_form(random_chain(6, seed=6, prismatic_fraction=0.3), "stacked")
+    q, qd, tau = (jnp.asarray(x) for x in np.random.default_rng(0).normal(size=(3, 16, 6)))
     kinematics = jax.vmap(chain_module.forward_pass, in_axes=(None, 0))
+    dynamics = jax.vmap(lagrangian.forward_dynamics.__wrapped__, in_axes=(None, 0, 0, 0))
     results = {}
     for elementwise in (False, True):
         monkeypatch.setattr(chain_module, "_ELEMENTWISE_PRODUCTS", elementwise)
-        results[elementwise] = jax.jit(kinematics)(system, q)
+        jax.clear_caches()  # read at trace time; the dynamics' inner jits cache their traces
+        results[elementwise] = (
+            jax.jit(kinematics)(system, q),
+            jax.jit(dynamics)(system, q, qd, tau),
+        )
     leaves = zip(*(jax.tree_util.tree_leaves(results[k]) for k in (False, True)), strict=True)
     for a, b in leaves:
         _close(a, b, 1e-12)
