@@ -68,7 +68,8 @@ Usage (from the repository root):
              --no-memory --markdown PATH --payload LO:HI (a randomised plant per lagrax rollout)
     forms of L's derivatives other than lagrax's choice (to re-measure that choice on
     another backend): --scalar-sweep on|off  --velocity-components N (6 or less: arm6's
-    velocities stay an array)
+    velocities stay an array)  --products einsum|elementwise (the chain's small products,
+    kinematics and stacked sweep: einsum is the CPU's choice, multiply-adds the others')
 """
 
 import argparse
@@ -98,16 +99,19 @@ def _emit(record: dict) -> None:
 
 
 def _setup(spec: dict):
-    """Import JAX for a worker: its float width, and the largest chain whose velocities are
-    differentiated as scalars when the command overrides lagrax's (`--velocity-components`;
-    the chain's sweep form, `--scalar-sweep`, is set on the chain by `_problem`)."""
+    """Import JAX for a worker: its float width, and where the command overrides lagrax's
+    choice, the largest chain whose velocities are differentiated as scalars
+    (`--velocity-components`) and the form of the chain's small products (`--products`; the
+    chain's sweep form, `--scalar-sweep`, is set on the chain by `_problem`)."""
     import jax
 
     jax.config.update("jax_enable_x64", spec["dtype"] == "float64")
-    from lagrax.dynamics import lagrangian
+    from lagrax.dynamics import chain, lagrangian
 
     if spec.get("velocity_components") is not None:
         lagrangian._VELOCITY_COMPONENTS_MAX_DOF = spec["velocity_components"]
+    if spec.get("products") is not None:
+        chain._ELEMENTWISE_PRODUCTS = spec["products"] == "elementwise"
     return jax
 
 
@@ -739,6 +743,11 @@ def main(argv=None) -> int:
         help="largest chain whose velocities are differentiated as scalars (default: lagrax's, 8)",
     )
     p.add_argument(
+        "--products",
+        choices=("einsum", "elementwise"),
+        help="the chain's small products (default: lagrax's, einsum on the CPU only)",
+    )
+    p.add_argument(
         "--payload",
         help="LO:HI: lagrax's rollouts each get a plant with a seeded payload in [LO, HI] kg",
     )
@@ -778,6 +787,10 @@ def main(argv=None) -> int:
         for name, value in (
             ("sweep_form", None if args.form == "auto" else repr(args.form)),
             ("lagrangian._VELOCITY_COMPONENTS_MAX_DOF", args.velocity_components),
+            (
+                "chain._ELEMENTWISE_PRODUCTS",
+                None if args.products is None else args.products == "elementwise",
+            ),
         )
         if value is not None
     ]
@@ -808,6 +821,7 @@ def main(argv=None) -> int:
         repeats=args.repeats,
         form=args.form,
         velocity_components=args.velocity_components,
+        products=args.products,
         payload=args.payload,
     )
     for model in args.models:

@@ -348,9 +348,10 @@ def with_sweep_form(chain: Chain, form: str) -> Chain:
     """The chain with its Lagrangian swept in another computational form (same dynamics).
 
     `lagrangian` runs its sweep down the chain against a small vector algebra in one of two
-    representations: stacked (3,) arrays with einsum products (few, wide operations) or
-    scalar components (every 3-vector three scalars and every product written out, all
-    elementwise over a batch, so XLA fuses a sweep and its derivatives into a few loops). Both
+    representations: stacked (3,) arrays with small products (einsum on the CPU, multiply-adds
+    on other backends; few, wide operations) or scalar components (every 3-vector three
+    scalars and every product written out, all elementwise over a batch, so XLA fuses a sweep
+    and its derivatives into a few loops). Both
     give the same M, C, G and their derivatives to round-off (the tests compare them); they
     differ in speed and compile time. Measured (benchmarks/RESULTS-rollout.md): batched PID
     rollouts in scalars, CPU two-link 4.8-6.5x and H100 two-link 1.4x faster, at the same
@@ -551,14 +552,18 @@ def random_chain(
     )
 
 
-# Stacked small products, in the form that is fastest on the backend that traces them.
-# CPU (vmapped over 1024 states, float32): dot/einsum beat broadcast multiply-adds by 2-4x at
-# run time (benchmarks/bench_dynamics.py --variants). GPU (H100, float32, B = 16384): the
-# multiply-adds fuse into the surrounding elementwise kernels while each tiny dot is a library
-# call, so they run 1.6x (forward dynamics) to 2x (a PID rollout) faster; and float32 dots on
-# the GPU run at TF32-like default precision (errors ~1e-3 relative in qdd), which the
-# multiply-adds avoid. `_ELEMENTWISE_PRODUCTS` is a test hook (the tests force the GPU form on
-# the CPU): None, the choice by backend, unless set; it is read at trace time.
+# Stacked small products (the kinematics', the joint frames' and the stacked sweep's), in the
+# form that is fastest on the backend that traces them. CPU (vmapped over 1024 states,
+# float32): dot/einsum beat broadcast multiply-adds by 2-4x at run time
+# (benchmarks/bench_dynamics.py --variants; the stacked sweep's arm6 rollouts 3.5-5x at
+# B = 1024, benchmarks/RESULTS-rollout.md). GPU (H100, float32, B = 16384, the space-frame
+# core before the sweep): the multiply-adds fuse into the surrounding elementwise kernels while
+# each tiny dot is a library call, so they ran 1.6x (forward dynamics) to 2x (a PID rollout)
+# faster; and float32 dots on the GPU run at TF32-like default precision (errors ~1e-3
+# relative in qdd), which the multiply-adds avoid. (The stacked sweep took einsum on every
+# backend until session 24; its GPU form is not yet measured: `bench_rollout.py --products`.)
+# `_ELEMENTWISE_PRODUCTS` is a test and benchmark hook (the tests force the GPU form on the
+# CPU): None, the choice by backend, unless set; it is read at trace time.
 _ELEMENTWISE_PRODUCTS: bool | None = None
 
 
@@ -726,9 +731,9 @@ def joint_frames(chain: Chain) -> JointFrames:
 class _Stacked:
     """3-vectors as (3,) arrays and 3x3 matrices as (3, 3) arrays, products in the backend's
     form (`_mv`: einsum on the CPU, multiply-adds elsewhere): few, wide operations (the form
-    for longer chains). A vector known to be zero at trace time (the
-    base at rest) is the Python 0.0, and costs nothing. Only static methods: a namespace that
-    `lagrangian` is written against, as is `_Scalars`."""
+    for longer chains). A vector known to be zero at trace time (the base at rest) is the
+    Python 0.0, and costs nothing. Only static methods: a namespace that `lagrangian` is
+    written against, as is `_Scalars`."""
 
     @staticmethod
     def vector(x):
