@@ -349,21 +349,21 @@ def with_sweep_form(chain: Chain, form: str) -> Chain:
 
     `lagrangian` runs its sweep down the chain against a small vector algebra in one of two
     representations: stacked (3,) arrays with small products (einsum on the CPU, multiply-adds
-    on other backends; few, wide operations) or scalar components (every 3-vector three
-    scalars and every product written out, all elementwise over a batch, so XLA fuses a sweep
-    and its derivatives into a few loops). Both
-    give the same M, C, G and their derivatives to round-off (the tests compare them); they
-    differ in speed and compile time. Measured (benchmarks/RESULTS-rollout.md): batched PID
-    rollouts in scalars, CPU two-link 4.8-6.5x and H100 two-link 1.4x faster, at the same
-    compile time (session 4). The 6-joint arm in scalars (session 9): on the CPU (fusion off)
-    rollouts 2-3x faster at B = 256 to 1024 and the reverse-mode gain gradient 2.3x faster,
-    but they compile in 8.7 s instead of 6.5 s and 25 s instead of 17 s; on the H100 (session
-    10, B = 16384, `batch_rollout`) rollouts 2.5x faster (199M steps/s, 3.6x MJX), compiled
-    in 17 s instead of 9 s (with `batch_rollout(..., constant_system=True)` on an H200,
-    session 11: 461M, 8.05x MJX), and the forward-mode gain gradient 1.5x the rollout
-    (H200). Elsewhere the longer compiles add up: with scalars for 4-6 joints the test suite
-    ran 10:54 instead of 8:40-9:30 (session 8). Hence the default, "auto": scalars for chains
-    of up to 3 joints; "scalar" pays for longer chains in long simulations and tuning runs.
+    on other backends; few, wide operations) or scalar components (every 3-vector three scalars
+    and every product written out, all elementwise over a batch, so XLA fuses a sweep and its
+    derivatives into a few loops). Both give the same M, C, G and their derivatives to round-off
+    (the tests compare them); they differ in speed and compile time. Measured
+    (benchmarks/RESULTS-rollout.md): batched PID rollouts in scalars, CPU two-link 4.8-6.5x and
+    H100 two-link 1.4x faster, at the same compile time (session 4). The 6-joint arm in scalars
+    (session 9): on the CPU (fusion off) rollouts 2-3x faster at B = 256 to 1024 and the
+    reverse-mode gain gradient 2.3x faster, but they compile in 8.7 s instead of 6.5 s and 25 s
+    instead of 17 s; on the H100 (session 10, B = 16384, `batch_rollout`) rollouts 2.5x faster
+    (199M steps/s, 3.6x MJX), compiled in 17 s instead of 9 s (with `batch_rollout(...,
+    constant_system=True)` on an H200, session 11: 461M, 8.05x MJX), and the forward-mode gain
+    gradient 1.5x the rollout (H200). Elsewhere the longer compiles add up: with scalars for 4-6
+    joints the test suite ran 10:54 instead of 8:40-9:30 (session 8). Hence the default, "auto":
+    scalars for chains of up to 3 joints; "scalar" pays for longer chains in long simulations
+    and tuning runs.
 
     On the CPU, differentiate a longer chain's scalar sweep with XLA's old fusion emitters
     (`XLA_FLAGS=--xla_cpu_use_fusion_emitters=false` before JAX starts, jaxlib < 0.11, as

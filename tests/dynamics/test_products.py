@@ -54,6 +54,7 @@ def test_elementwise_products_equal_einsum(monkeypatch):
             jax.jit(kinematics)(system, q),
             jax.jit(dynamics)(system, q, qd, tau),
         )
+    jax.clear_caches()  # no later test reuses a trace of the forced form
     leaves = zip(*(jax.tree_util.tree_leaves(results[k]) for k in (False, True)), strict=True)
     for a, b in leaves:
         _close(a, b, 1e-12)
