@@ -597,11 +597,14 @@ def fit_consistent(
         W: a precomputed stacked regressor.
 
     Raises:
-        ValueError: for an unknown solver or an init of the wrong length.
+        ValueError: for an unknown solver, a negative or non-finite prior weight, or an init of
+            the wrong length.
     """
     _check_chain(chain)
     if solver not in ("lbfgs", "adam"):
         raise ValueError(f"solver must be 'lbfgs' or 'adam', got {solver!r}")
+    if not (np.isfinite(prior_weight) and prior_weight >= 0):
+        raise ValueError(f"prior_weight must be a finite number >= 0, got {prior_weight!r}")
     n = chain.n_dof
     p = 12 * n if friction else 10 * n
     own = np.array(inertial_parameters(chain, friction=friction), np.float64)
@@ -624,17 +627,17 @@ def fit_consistent(
     Rt = jnp.pad(Rt, ((0, p + 1 - Rt.shape[0]), (0, 0)))  # fewer rows than p + 1: zeros
     R, y, r0 = Rt[:p, :p], Rt[:p, p], Rt[p, p] ** 2
     if init is None:
-        # The minimiser of the same quadratic without the physical constraint, with
-        # G = R^T R and b = R^T y: (G + lambda I)(pi - pi_0) = b - G pi_0 (a p x p least-squares
-        # solve; the minimum-norm step where the data leave directions free), lifted below to
-        # the nearest physical point. Where it is physical the fit starts at the optimum,
-        # otherwise close to it.
+        # The minimiser of the same quadratic without the physical constraint: the step
+        # d = pi - pi_0 minimising |R d - (y - R pi_0)|^2 + lambda |d|^2, solved as the stacked
+        # least-squares problem [R; sqrt(lambda) I] d = [y - R pi_0; 0] (the condition number
+        # of R, not of the normal equations' R^T R), then lifted below to the nearest physical
+        # point. Where it is physical the fit starts at the optimum, otherwise close to it.
         # (From the chain's own parameters L-BFGS crawls along the loss's ill-conditioned
         # directions: 2,000 steps left a viscous coefficient 24% off on a 3-link arm.)
         Rn, yn = np.asarray(R, np.float64), np.asarray(y, np.float64)
-        Gn = Rn.T @ Rn
-        A = Gn + prior_weight * np.eye(p)
-        step, *_ = np.linalg.lstsq(A, Rn.T @ yn - Gn @ prior, rcond=1e-12)
+        A = np.vstack([Rn, np.sqrt(prior_weight) * np.eye(p)])
+        rhs = np.concatenate([yn - Rn @ prior, np.zeros(p)])
+        step, *_ = np.linalg.lstsq(A, rhs, rcond=None)
         init = prior + step
         init[10 * n :] = np.maximum(init[10 * n :], 0.01)  # where the softplus has slope
     floor = 1e-6 * max(float(np.abs(init[: 10 * n]).max()), 1.0)

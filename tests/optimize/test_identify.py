@@ -209,6 +209,20 @@ def test_consistent_fit_default_start_and_adam(arm, train, W, pi_true):
         assert np.max(np.abs(K @ fit.pi - K @ pi_true)) < 1e-5 * scale
 
 
+def test_consistent_fit_default_start_is_accurate_to_round_off(arm, train, W):
+    """The default start solves the regularised least squares in its stacked form, so on
+    noise-free data its normalised torque loss is round-off squared (6e-31 measured); the
+    normal equations square the regressor's condition number and started at 7.6e-25."""
+    fit = fit_consistent(arm, train, W=W, steps=1)
+    assert fit.loss[0] < 1e-27
+
+
+def test_consistent_fit_rejects_a_bad_prior_weight(arm, train, W):
+    for weight in (-1e-8, float("nan")):
+        with pytest.raises(ValueError, match="prior_weight must be a finite number >= 0"):
+            fit_consistent(arm, train, W=W, prior_weight=weight)
+
+
 def test_least_squares_goes_non_physical_where_consistent_fit_does_not(arm, pi_true, held_out):
     """Poor excitation (0.1 rad, two harmonics, 1 s) and torque noise 0.2 N m. Least squares,
     even given the true parameters for every direction the data leave free, returns links whose
