@@ -86,6 +86,7 @@ from lagrax._xla_flags import FUSION_OFF, fusion_flag_supported
 
 HERE = Path(__file__).resolve().parent
 MODELS = ("two_link", "arm6")
+ENGINES = ("lagrax", "lagrax-L", "lagrax-q", "lagrax-c", "lagrax-qc", "mjx")
 DT = 1e-3
 
 
@@ -238,7 +239,7 @@ def _program(
         masses = np.random.default_rng(1).uniform(*payload, size=B)
         chain = jax.vmap(with_payload, (None, 0))(chain, jnp.asarray(masses, q0s.dtype))
         batched = ("system", "q0")
-    if engine in ("lagrax", "lagrax-L", "lagrax-q", "lagrax-c", "lagrax-qc"):
+    if engine != "mjx":
 
         def batch(chain, pid, q0s):
             traj = control.batch_rollout(
@@ -777,6 +778,10 @@ def main(argv=None) -> int:
             p.error(f"--payload needs 0 <= LO <= HI, got {args.payload!r}")
         args.payload = [lo, hi]
     engines = [e for e in args.engines.split(",") if e]
+    for name, given, known in (("--models", args.models, MODELS), ("--engines", engines, ENGINES)):
+        unknown = [x for x in given if x not in known]
+        if unknown:
+            p.error(f"{name}: unknown {', '.join(map(repr, unknown))}; known: {', '.join(known)}")
     if args.render:
         saved = json.loads(Path(args.render).read_text())
         print(_tables(saved["records"], saved["machine"], args))
