@@ -51,11 +51,11 @@ that lagrax's fusion-on rows are measured against MJX's best setting in the same
 
 Gradients (lagrax, `--grad-batch` rollouts, default 1024): the cost is the mean squared tracking
 error of the batch, differentiated with respect to the PID gains (kp, ki, kd: 3n numbers) in
-reverse mode (`jax.grad`; also with `checkpoint=1`, every cycle rematerialised) and forward
-mode (`jax.jacfwd`), each timed against the forward rollout of the same batch in
-`--grad-rounds` interleaved rounds: the ratio of the best times, and the median (and
-quartiles) of the ratios within a round. Memory: the temporary buffer size XLA reports for
-the gradient of one 10,000-step rollout with and without `checkpoint`
+reverse mode (`jax.grad`; also with `checkpoint=1`, every cycle rematerialised) and forward mode
+(`jax.jacfwd`; and one `jax.jvp`, the price of one direction of it), each timed against the
+forward rollout of the same batch in `--grad-rounds` interleaved rounds: the ratio of the best
+times, and the median (and quartiles) of the ratios within a round. Memory: the temporary buffer
+size XLA reports for the gradient of one 10,000-step rollout with and without `checkpoint`
 (`compiled.memory_analysis()`).
 
 Usage (from the repository root):
@@ -383,7 +383,8 @@ def _gain_cost(
 
 
 def _gain_programs(cost) -> dict:
-    """{name: function of the gains}: the rollout cost and its gradient three ways."""
+    """{name: function of the gains}: the rollout cost, its gradient three ways, and what
+    one direction of forward mode costs."""
     import jax
 
     return {
@@ -392,6 +393,9 @@ def _gain_programs(cost) -> dict:
         # every cycle rematerialised: only the carry is stored, the backward loop recomputes
         "grad reverse, checkpoint=1": jax.grad(functools.partial(cost, checkpoint=1)),
         "grad forward": jax.jacfwd(cost),
+        # along the gains themselves (all scaled at once): a direction XLA cannot fold, as it
+        # folds some of jacfwd's constant basis
+        "jvp, one direction": lambda gains: jax.jvp(cost, (gains,), (gains,))[1],
     }
 
 
