@@ -517,6 +517,9 @@ def _machine() -> dict:
         "cpus": os.cpu_count(),
         "backend": jax.default_backend(),
         "devices": [str(d) for d in jax.devices()],
+        "device_kind": jax.devices()[0].device_kind,
+        # what the user set (the workers add or drop the fusion flag themselves)
+        "xla_flags": os.environ.get("XLA_FLAGS", "").replace(FUSION_OFF, "").strip(),
     }
     try:
         import mujoco
@@ -557,9 +560,12 @@ def _tables(records: list[dict], machine: dict, args) -> str:
     lines = []
     lines.append(
         f"Machine: {machine.get('cpu_model', machine['processor'])}, {machine['cpus']} CPUs, "
-        f"backend {machine['backend']} ({', '.join(machine['devices'])}); jax {machine['jax']}, "
+        f"backend {machine['backend']} ({', '.join(machine['devices'])}, "
+        f"{machine.get('device_kind', '?')}); jax {machine['jax']}, "
         f"mujoco {machine.get('mujoco', '?')}, lagrax commit {machine.get('commit', '?')}."
     )
+    if machine.get("xla_flags"):
+        lines.append(f"XLA_FLAGS (every engine): {machine['xla_flags']}")
     lines.append(
         f"{args.steps} cycles of {DT * 1e3:g} ms, {args.integrator}, {args.dtype}; steps/s = B T / "
         "best run time; compile = first call - best run."
