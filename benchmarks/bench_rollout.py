@@ -53,10 +53,10 @@ Gradients (lagrax, `--grad-batch` rollouts, default 1024): the cost is the mean 
 error of the batch, differentiated with respect to the PID gains (kp, ki, kd: 3n numbers) in
 reverse mode (`jax.grad`; also with `checkpoint=1`, every cycle rematerialised) and forward mode
 (`jax.jacfwd`; and one `jax.jvp`, the price of one direction of it), each timed against the
-forward rollout of the same batch in `--grad-rounds` interleaved rounds: the ratio of the best
-times, and the median (and quartiles) of the ratios within a round. Memory: the temporary buffer
-size XLA reports for the gradient of one 10,000-step rollout with and without `checkpoint`
-(`compiled.memory_analysis()`).
+forward rollout of the same batch in `--grad-rounds` interleaved rounds of the two alone: the
+ratio of the best times, and the median (and quartiles) of the ratios within a round. Memory:
+the temporary buffer size XLA reports for the gradient of one 10,000-step rollout with and
+without `checkpoint` (`compiled.memory_analysis()`).
 
 Usage (from the repository root):
 
@@ -422,17 +422,28 @@ def _worker_grads(spec: dict) -> None:
         start = time.perf_counter()
         jax.block_until_ready(fn(gains))
         firsts[name] = time.perf_counter() - start
-    times = _round_times({k: functools.partial(f, gains) for k, f in fns.items()}, spec["repeats"])
-    best = {name: min(t) for name, t in times.items()}
+    # Each program is timed in rounds with the rollout cost alone: timed beside the others it
+    # pays for their memory (the two-link arm's checkpoint=1 gradient, B = 1024, ran 1.17x
+    # slower in rounds that also held plain reverse mode's gradient).
+    calls = {k: functools.partial(f, gains) for k, f in fns.items()}
+    rollout = "rollout cost"
+    pairs = {
+        name: _round_times({rollout: calls[rollout], name: calls[name]}, spec["repeats"])
+        for name in fns
+        if name != rollout
+    }
+    pairs[rollout] = {rollout: [t for times in pairs.values() for t in times[rollout]]}
     for name in fns:
-        median, lower, upper = _paired_ratios(times, name, "rollout cost")
+        times = pairs[name]
+        best = min(times[name])
+        median, lower, upper = _paired_ratios(times, name, rollout)
         _emit(
             dict(
                 base,
                 mode=name,
-                compile_s=max(firsts[name] - best[name], 0.0),
-                run_s=best[name],
-                ratio=best[name] / best["rollout cost"],
+                compile_s=max(firsts[name] - best, 0.0),
+                run_s=best,
+                ratio=best / min(times[rollout]),
                 ratio_median=median,
                 ratio_quartiles=[lower, upper],
                 rounds=spec["repeats"],
