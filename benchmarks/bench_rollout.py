@@ -423,7 +423,7 @@ def _worker_grads(spec: dict) -> None:
         jax.block_until_ready(fn(gains))
         firsts[name] = time.perf_counter() - start
     # Each program is timed in rounds with the rollout cost alone: timed beside the others it
-    # pays for their memory (the two-link arm's checkpoint=1 gradient, B = 1024, ran 1.17x
+    # pays for their memory (the two-link arm's checkpoint=1 gradient, B = 1024, ran 1.16-1.20x
     # slower in rounds that also held plain reverse mode's gradient).
     calls = {k: functools.partial(f, gains) for k, f in fns.items()}
     rollout = "rollout cost"
