@@ -446,7 +446,7 @@ def _worker_grads(spec: dict) -> None:
                 ratio=best / min(times[rollout]),
                 ratio_median=median,
                 ratio_quartiles=[lower, upper],
-                rounds=spec["repeats"],
+                rounds=len(times[name]),
             )
         )
 
