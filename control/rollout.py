@@ -52,6 +52,7 @@ import numpy as np
 from lagrax.control import integrators
 from lagrax.control.reference import as_reference
 from lagrax.dynamics._checks import check_finite
+from lagrax.dynamics.chain import Chain, fold
 from lagrax.dynamics._compile import jit
 from lagrax.dynamics.lagrangian import _SAVED, _split
 
@@ -617,9 +618,12 @@ class _Constant:
     `batched=True` takes a batch of trees (a leading axis on every leaf): a leaf equal across
     the batch is compiled in once, without its batch axis, and a leaf that varies stays a
     child (a traced, batched argument), so a batch of plants that differ in their masses alone
-    keeps their geometry constant. Otherwise the node has no children."""
+    keeps their geometry constant. Otherwise the node has no children. A `Chain` has its
+    shared constants folded at trace time as well (`lagrax.dynamics.chain.fold`)."""
 
     def __init__(self, tree, batched: bool = False):
+        if isinstance(tree, Chain):
+            tree = fold(tree, batched=batched)  # TracerArrayConversionError if traced
         leaves, treedef = jax.tree_util.tree_flatten(tree)
         arrays = [np.asarray(x) for x in leaves]  # TracerArrayConversionError if traced
         same = tuple(not batched or bool(np.all(x == x[:1])) for x in arrays)

@@ -62,11 +62,6 @@ PRISMATIC = "prismatic"
 _JOINT_TYPES = (REVOLUTE, PRISMATIC)
 
 
-@functools.partial(
-    jax.tree_util.register_dataclass,
-    data_fields=["screw", "home", "mass", "com", "inertia", "gravity", "viscous", "coulomb"],
-    meta_fields=["joint_types", "names", "coulomb_smoothing", "sweep_form"],
-)
 @dataclasses.dataclass(frozen=True)
 class Chain:
     """A serial chain of revolute and prismatic joints (a pytree).
@@ -95,6 +90,10 @@ class Chain:
             round-off, at different speeds and compile times): "auto" (the default: scalar
             components for chains of up to 3 joints, stacked arrays beyond), "scalar" or
             "stacked" (`with_sweep_form`).
+        folded: the scalar sweep's constants as Python floats (static), or None (the
+            default): set by `fold` for a chain compiled into a program, and dropped by
+            `dataclasses.replace` and every builder, so that it never outlives the values it
+            was folded from.
     """
 
     screw: jax.Array
@@ -109,6 +108,7 @@ class Chain:
     names: tuple[str, ...]
     coulomb_smoothing: float = 0.0
     sweep_form: str = "auto"
+    folded: "_Folded | None" = dataclasses.field(default=None, init=False, repr=False, compare=False)
 
     @property
     def n_dof(self) -> int:
@@ -117,6 +117,27 @@ class Chain:
     @property
     def dtype(self):
         return self.mass.dtype
+
+
+_DATA_FIELDS = ("screw", "home", "mass", "com", "inertia", "gravity", "viscous", "coulomb")
+_META_FIELDS = ("joint_types", "names", "coulomb_smoothing", "sweep_form", "folded")
+
+
+def _flatten(chain: Chain):
+    leaves = [(jax.tree_util.GetAttrKey(f), getattr(chain, f)) for f in _DATA_FIELDS]
+    return leaves, tuple(getattr(chain, f) for f in _META_FIELDS)
+
+
+def _unflatten(meta, leaves) -> Chain:
+    """A chain of these leaves, with `folded` kept (it is static: the leaves a transformation
+    puts here are tracers of the same values, or a batch whose folded parts are shared)."""
+    chain = object.__new__(Chain)
+    for field, x in zip(_DATA_FIELDS + _META_FIELDS, (*leaves, *meta), strict=True):
+        object.__setattr__(chain, field, x)
+    return chain
+
+
+jax.tree_util.register_pytree_with_keys(Chain, _flatten, _unflatten)
 
 
 def _default_dtype(dtype):
@@ -818,7 +839,14 @@ def _sum(*terms):
 
 
 def _prod(a, b):
-    return 0.0 if _is_zero(a) or _is_zero(b) else a * b
+    """a b, emitting nothing for a factor known at trace time to be 0 or +-1 (a Python float:
+    the base at rest, or a constant of a `fold`ed chain) but the negation of -1."""
+    if _is_zero(a) or _is_zero(b):
+        return 0.0
+    for x, y in ((a, b), (b, a)):
+        if type(x) is float and abs(x) == 1.0:
+            return y if x > 0.0 else -y
+    return a * b
 
 
 def _diff(a, b):
@@ -933,7 +961,10 @@ class _Scalars:
     @staticmethod
     def turned(R, c, s):
         """`_Stacked.turned`, row by row."""
-        return tuple((r[0] * c + r[1] * s, r[1] * c - r[0] * s, r[2]) for r in R)
+        return tuple(
+            (_sum(_prod(r[0], c), _prod(r[1], s)), _diff(_prod(r[1], c), _prod(r[0], s)), r[2])
+            for r in R
+        )
 
 
 def lagrangian(chain: Chain, q, qd) -> jax.Array:
@@ -973,19 +1004,27 @@ def sweep(chain: Chain):
     through them as through any other value.
     """
     V = _Scalars if _scalar_sweep(chain) else _Stacked
-    frames = joint_frames(chain)
-    links = [
-        (
-            joint_type,
-            V.matrix(frames.rotation[i]),
-            V.vector(frames.offset[i]),
-            V.vector(frames.com[i]),
-            V.matrix(frames.inertia[i]),
-            chain.mass[i],
+    folded = chain.folded if V is _Scalars else None
+    constants = folded._asdict() if folded is not None else dict.fromkeys(_Folded._fields)
+    if any(x is None for x in constants.values()):  # some not folded: traced
+        frames = joint_frames(chain)
+        traced = {
+            "rotation": [V.matrix(x) for x in frames.rotation],
+            "offset": [V.vector(x) for x in frames.offset],
+            "com": [V.vector(x) for x in frames.com],
+            "inertia": [V.matrix(x) for x in frames.inertia],
+            "mass": [chain.mass[i] for i in range(chain.n_dof)],
+            "gravity": V.vector(chain.gravity),
+        }
+        constants = {k: traced[k] if x is None else x for k, x in constants.items()}
+    links = list(
+        zip(
+            chain.joint_types,
+            *(constants[k] for k in ("rotation", "offset", "com", "inertia", "mass")),
+            strict=True,
         )
-        for i, joint_type in enumerate(chain.joint_types)
-    ]
-    gravity = V.vector(chain.gravity)
+    )
+    gravity = constants["gravity"]
 
     def L(q, qd):
         cos, sin = V.cos_sin(q)
@@ -995,8 +1034,9 @@ def sweep(chain: Chain):
         for i, (joint_type, R, p, com, inertia, m) in enumerate(links):
             c, s = (cos[i], sin[i]) if joint_type == REVOLUTE else (None, None)
             state = (w, v, gamma, height)
-            # the first links, where the base's known zeros still save work, traced inline
-            step = _link if any(_is_zero(x) for x in state) else _link_jit
+            # traced inline where known values save work: the first links (the base's zeros)
+            # and every link of a folded chain (a jit's arguments would be traced)
+            step = _link if folded is not None or any(map(_is_zero, state)) else _link_jit
             w, v, gamma, height, dK, dP = step(
                 V, joint_type, R, p, com, inertia, m, c, s, q[i], qd[i], *state
             )
@@ -1005,6 +1045,64 @@ def sweep(chain: Chain):
         return K - P
 
     return L
+
+
+class _Folded(NamedTuple):
+    """The constants of a chain's scalar sweep (`sweep`) as nested tuples of Python floats, in
+    `_Scalars`' form (per link: rotation and inertia as row tuples, offset and com as 3-tuples;
+    mass per link; gravity a 3-tuple), each None where it is not folded (it depends on a field
+    that varies over a batch of plants)."""
+
+    rotation: tuple | None
+    offset: tuple | None
+    com: tuple | None
+    inertia: tuple | None
+    mass: tuple | None
+    gravity: tuple | None
+
+
+def fold(chain: Chain, *, batched: bool = False) -> Chain:
+    """The chain with its scalar sweep's constants folded at trace time: `joint_frames`,
+    masses and gravity as Python floats (`Chain.folded`), so that the sweep emits no operation
+    for a product with an entry that is 0 or 1 (most of a real arm's: axes along the frames',
+    diagonal inertias), which XLA does not remove (IEEE semantics: $0 \\cdot x$ is NaN for an
+    infinite x). A chain in stacked form is returned as it is.
+
+    For a chain compiled into a program (`batch_rollout(..., constant_system=True)`, the
+    tuner's nominal plant); the values must be concrete. With `batched`, the chain is a batch
+    of plants (a leading axis on every leaf) and only the constants that depend on fields the
+    batch shares are folded (a batch of payloads: the rotations and offsets). Measured (arm6
+    in scalars, rollouts with the plant compiled in, float32, 1,000 cycles; session 29,
+    2-core CPU, B = 2048): the lowered program 4,411 operations instead of 7,039, compiled in
+    1.1 s instead of 2.2 s and run 2.6x faster; the results equal to round-off (the folded
+    constants' own products are taken in double precision)."""
+    if not _scalar_sweep(chain):
+        return chain
+    with jax.ensure_compile_time_eval():
+        values = {f: np.asarray(getattr(chain, f)) for f in _DATA_FIELDS}
+        shared = {f for f, x in values.items() if not batched or bool(np.all(x == x[:1]))}
+        one = jax.tree_util.tree_map(lambda x: x[0], chain) if batched else chain
+        frames = joint_frames(one)
+
+    def floats(x, *needs):  # None unless the fields x depends on are shared
+        return _tuples(np.asarray(x, np.float64).tolist()) if set(needs) <= shared else None
+
+    geometry = ("screw", "home")
+    folded = _Folded(
+        rotation=floats(frames.rotation, *geometry),
+        offset=floats(frames.offset, *geometry),
+        com=floats(frames.com, *geometry, "com"),
+        inertia=floats(frames.inertia, *geometry, "inertia"),
+        mass=floats(one.mass, "mass"),
+        gravity=floats(one.gravity, "gravity"),
+    )
+    out = dataclasses.replace(chain)
+    object.__setattr__(out, "folded", folded)
+    return out
+
+
+def _tuples(x):
+    return tuple(map(_tuples, x)) if isinstance(x, list) else x
 
 
 def _link(V, joint_type, R, p, com, inertia, m, c, s, qi, qdi, w, v, gamma, height):

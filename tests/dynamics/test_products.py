@@ -250,9 +250,9 @@ def test_a_scalar_sweep_rollout_with_the_plant_compiled_in_is_one_program_in_eit
     monkeypatch,
 ):
     # In scalar components the product form reaches the dynamics only through the joint
-    # frames, so once XLA has folded them into constants the two forms compile to the same
-    # program; unfolded, the GPU form's zeros and ones of the frames stay in every cycle
-    # (arm6's loop had 519 instructions against 174).
+    # frames, which a plant compiled in has folded at trace time (`chain.fold`), so the two
+    # forms compile to the same program; unfolded by XLA, the GPU form's zeros and ones of the
+    # frames stayed in every cycle (arm6's loop had 519 instructions against 174).
     from lagrax.control import Step, batch_rollout, make_pid
 
     system = with_sweep_form(random_chain(4, seed=2, prismatic_fraction=0.3), "scalar")
@@ -273,3 +273,73 @@ def test_a_scalar_sweep_rollout_with_the_plant_compiled_in_is_one_program_in_eit
     monkeypatch.setattr(chain_module, "_ELEMENTWISE_PRODUCTS", True)
     assert program() == dots
     jax.clear_caches()
+
+
+def _equations(jaxpr) -> list:
+    """A jaxpr's equations and, in their place, those of the jaxprs they call."""
+    out = []
+    for eqn in jaxpr.eqns:
+        out.append(eqn)
+        for sub in jax.extend.core.jaxprs_in_params(eqn.params):
+            out += _equations(sub)
+    return out
+
+
+def _known_factors(jaxpr) -> int:
+    """Multiplications of a jaxpr (with the jaxprs it calls) by a literal 0 or +-1."""
+    return sum(
+        float(x.val) in (0.0, 1.0, -1.0)
+        for eqn in _equations(jaxpr)
+        if eqn.primitive.name == "mul"
+        for x in eqn.invars
+        if isinstance(x, jax.extend.core.Literal)
+    )
+
+
+def test_a_folded_chain_has_the_same_dynamics_in_fewer_operations():
+    # arm6's frames are mostly zeros and ones (axes along the frames' own, diagonal inertias):
+    # folded into Python floats, the sweep emits nothing for them
+    from lagrax.dynamics import load_model
+
+    arm = with_sweep_form(load_model("arm6"), "scalar")
+    folded = chain_module.fold(arm)
+    assert folded.folded is not None and arm.folded is None
+    rng = np.random.default_rng(7)
+    q, qd, tau = (jnp.asarray(rng.normal(size=(8, 6))) for _ in range(3))
+    dynamics = jax.jit(jax.vmap(_dynamics, in_axes=(None, 0, 0, 0)))
+    for a, b in zip(dynamics(arm, q, qd, tau), dynamics(folded, q, qd, tau), strict=True):
+        _close(a, b, 1e-12)
+
+    sweeps = [jax.make_jaxpr(chain_module.sweep(c))(q[0], qd[0]).jaxpr for c in (arm, folded)]
+    assert _known_factors(sweeps[1]) == 0  # no product with a known 0 or 1 is emitted
+    assert len(_equations(sweeps[1])) < 0.6 * len(_equations(sweeps[0]))  # 416 against 854
+    fd = jax.jit(lagrangian.forward_dynamics.__wrapped__)
+    sizes = [len(_lowered_ops(fd.lower(c, q[0], qd[0], tau[0]))) for c in (arm, folded)]
+    assert sizes[1] < 0.75 * sizes[0], sizes  # what XLA is given: 5,271 -> 3,689
+
+
+def _lowered_ops(lowered) -> list[str]:
+    return re.findall(r"= \"?(stablehlo\.[a-z_]+)", lowered.as_text())
+
+
+def test_fold_keeps_only_what_a_batch_shares_and_never_outlives_its_values():
+    from lagrax.dynamics import load_model
+
+    arm = with_sweep_form(load_model("arm6"), "scalar")
+    payloads = jax.vmap(with_payload, (None, 0))(arm, jnp.array([0.0, 0.5, 2.0]))
+    folded = chain_module.fold(payloads, batched=True).folded
+    # a payload changes the last link's mass, centre of mass and inertia; not the geometry
+    assert folded.rotation is not None and folded.offset is not None
+    assert folded.gravity is not None
+    assert folded.com is folded.inertia is folded.mass is None
+
+    whole = chain_module.fold(arm)
+    assert jax.jit(lambda c: c)(whole).folded == whole.folded  # static: survives a jit
+    assert jax.tree_util.tree_structure(whole) != jax.tree_util.tree_structure(arm)
+    assert with_payload(whole, 0.5).folded is None  # new values: nothing stale kept
+    assert with_sweep_form(whole, "scalar").folded is None
+    stacked = with_sweep_form(arm, "stacked")
+    assert chain_module.fold(stacked).folded is None  # the stacked sweep does not use it
+
+    with pytest.raises(jax.errors.TracerArrayConversionError):
+        jax.jit(chain_module.fold)(arm)
