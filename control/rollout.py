@@ -52,8 +52,8 @@ import numpy as np
 from lagrax.control import integrators
 from lagrax.control.reference import as_reference
 from lagrax.dynamics._checks import check_finite
-from lagrax.dynamics.chain import Chain, fold
 from lagrax.dynamics._compile import jit
+from lagrax.dynamics.chain import Chain, fold
 from lagrax.dynamics.lagrangian import _SAVED, _split
 
 __all__ = ["Trajectory", "rollout", "batch_rollout", "broadcast_batch", "BATCHABLE"]

@@ -108,7 +108,9 @@ class Chain:
     names: tuple[str, ...]
     coulomb_smoothing: float = 0.0
     sweep_form: str = "auto"
-    folded: "_Folded | None" = dataclasses.field(default=None, init=False, repr=False, compare=False)
+    folded: "_Folded | None" = dataclasses.field(
+        default=None, init=False, repr=False, compare=False
+    )
 
     @property
     def n_dof(self) -> int:
