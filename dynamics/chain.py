@@ -1053,7 +1053,7 @@ class _Folded(NamedTuple):
     """The constants of a chain's scalar sweep (`sweep`) as nested tuples of Python floats, in
     `_Scalars`' form (per link: rotation and inertia as row tuples, offset and com as 3-tuples;
     mass per link; gravity a 3-tuple), each None where it is not folded (it depends on a field
-    that varies over a batch of plants)."""
+    that varies over a batch of plants: `_FOLDED_FROM`)."""
 
     rotation: tuple | None
     offset: tuple | None
@@ -1061,6 +1061,17 @@ class _Folded(NamedTuple):
     inertia: tuple | None
     mass: tuple | None
     gravity: tuple | None
+
+
+# the fields each folded constant is computed from
+_FOLDED_FROM = {
+    "rotation": {"screw", "home"},
+    "offset": {"screw", "home"},
+    "com": {"screw", "home", "com"},
+    "inertia": {"screw", "home", "inertia"},
+    "mass": {"mass"},
+    "gravity": {"gravity"},
+}
 
 
 def fold(chain: Chain, *, batched: bool = False) -> Chain:
@@ -1075,9 +1086,9 @@ def fold(chain: Chain, *, batched: bool = False) -> Chain:
     of plants (a leading axis on every leaf) and only the constants that depend on fields the
     batch shares are folded (a batch of payloads: the rotations and offsets). Measured (arm6
     in scalars, rollouts with the plant compiled in, float32, 1,000 cycles; session 29,
-    2-core CPU, B = 2048): the lowered program 4,411 operations instead of 7,039, compiled in
-    1.1 s instead of 2.2 s and run 2.6x faster; the results equal to round-off (the folded
-    constants' own products are taken in double precision)."""
+    2-core CPU, B = 2048): the lowered program 4,411 operations instead of 7,031 and compiled
+    in 1.1 s instead of 2.2 s; the results equal to round-off (the folded constants' own
+    products are taken in double precision)."""
     if not _scalar_sweep(chain):
         return chain
     with jax.ensure_compile_time_eval():
@@ -1085,19 +1096,33 @@ def fold(chain: Chain, *, batched: bool = False) -> Chain:
         shared = {f for f, x in values.items() if not batched or bool(np.all(x == x[:1]))}
         one = jax.tree_util.tree_map(lambda x: x[0], chain) if batched else chain
         frames = joint_frames(one)
-
-    def floats(x, *needs):  # None unless the fields x depends on are shared
-        return _tuples(np.asarray(x, np.float64).tolist()) if set(needs) <= shared else None
-
-    geometry = ("screw", "home")
+    constants = {**frames._asdict(), "mass": one.mass, "gravity": one.gravity}
     folded = _Folded(
-        rotation=floats(frames.rotation, *geometry),
-        offset=floats(frames.offset, *geometry),
-        com=floats(frames.com, *geometry, "com"),
-        inertia=floats(frames.inertia, *geometry, "inertia"),
-        mass=floats(one.mass, "mass"),
-        gravity=floats(one.gravity, "gravity"),
+        **{
+            k: _tuples(np.asarray(constants[k], np.float64).tolist())
+            if _FOLDED_FROM[k] <= shared
+            else None
+            for k in _Folded._fields
+        }
     )
+    return _with_folded(chain, folded)
+
+
+def replace(chain: Chain, **changes) -> Chain:
+    """`dataclasses.replace(chain, **changes)` that keeps those of the chain's folded constants
+    (`fold`) that depend on none of the changed fields: a payload (`with_payload`) or a mass
+    scale (`scale_masses`) on a plant compiled in leaves its rotations and offsets folded."""
+    out = dataclasses.replace(chain, **changes)
+    if chain.folded is None:
+        return out
+    kept = {
+        k: None if _FOLDED_FROM[k] & changes.keys() else x
+        for k, x in chain.folded._asdict().items()
+    }
+    return _with_folded(out, _Folded(**kept))
+
+
+def _with_folded(chain: Chain, folded: _Folded) -> Chain:
     out = dataclasses.replace(chain)
     object.__setattr__(out, "folded", folded)
     return out

@@ -7,8 +7,6 @@ their (traceable) arguments, so `jax.vmap` over payload masses builds a batch of
 (the result is physical for every admissible input) and make them when the inputs are concrete.
 """
 
-import dataclasses
-
 import jax.numpy as jnp
 import numpy as np
 
@@ -75,7 +73,7 @@ def with_payload(arm: _chain.Chain, mass, offset=None) -> _chain.Chain:
         return mass_i * (jnp.dot(d, d) * E - jnp.outer(d, d))
 
     I_new = I + shift(m, c - c_new) + shift(mass, r - c_new)
-    return dataclasses.replace(
+    return _chain.replace(
         arm,
         mass=arm.mass.at[-1].set(m_new),
         com=arm.com.at[-1].set(c_new),
@@ -110,4 +108,4 @@ def scale_masses(arm: _chain.Chain, scale) -> _chain.Chain:
     if _checks.concrete(s) and not np.all(np.asarray(s) > 0):
         raise ValueError(f"mass scale factors must be positive, got {np.asarray(s)}")
     s = jnp.broadcast_to(s, (n,))
-    return dataclasses.replace(arm, mass=arm.mass * s, inertia=arm.inertia * s[:, None, None])
+    return _chain.replace(arm, mass=arm.mass * s, inertia=arm.inertia * s[:, None, None])

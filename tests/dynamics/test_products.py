@@ -5,6 +5,7 @@ its Lagrangian sweep two representations (stacked arrays, scalar components: the
 dynamics, and the same parameter gradients. CI runs on CPU, so the GPU forms are checked here
 by forcing them."""
 
+import dataclasses
 import re
 from collections import Counter
 
@@ -18,6 +19,7 @@ from lagrax.dynamics import (
     lagrangian,
     mass_matrix,
     random_chain,
+    scale_masses,
     with_payload,
     with_sweep_form,
 )
@@ -336,7 +338,14 @@ def test_fold_keeps_only_what_a_batch_shares_and_never_outlives_its_values():
     whole = chain_module.fold(arm)
     assert jax.jit(lambda c: c)(whole).folded == whole.folded  # static: survives a jit
     assert jax.tree_util.tree_structure(whole) != jax.tree_util.tree_structure(arm)
-    assert with_payload(whole, 0.5).folded is None  # new values: nothing stale kept
+    heavier = with_payload(whole, 0.5).folded  # new masses: those parts are dropped
+    assert (
+        heavier
+        == folded._replace(mass=None, com=None, inertia=None)
+        == whole.folded._replace(mass=None, com=None, inertia=None)
+    )
+    assert scale_masses(whole, 1.2).folded == whole.folded._replace(mass=None, inertia=None)
+    assert dataclasses.replace(whole, com=whole.com).folded is None  # anything else drops all
     assert with_sweep_form(whole, "scalar").folded is None
     stacked = with_sweep_form(arm, "stacked")
     assert chain_module.fold(stacked).folded is None  # the stacked sweep does not use it
