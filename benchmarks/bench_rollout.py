@@ -70,10 +70,12 @@ Usage (from the repository root):
     another backend): --scalar-sweep on|off  --velocity-components N (6 or less: arm6's
     velocities stay an array)  --products einsum|elementwise (the chain's small products,
     kinematics and stacked sweep: einsum is the CPU's choice, multiply-adds the others')
+    --fold off (a plant compiled in keeps its scalar sweep's constants traced, for XLA to fold)
 """
 
 import argparse
 import functools
+import itertools
 import json
 import os
 import platform
@@ -113,6 +115,7 @@ def _setup(spec: dict):
         lagrangian._VELOCITY_COMPONENTS_MAX_DOF = spec["velocity_components"]
     if spec.get("products") is not None:
         chain._ELEMENTWISE_PRODUCTS = spec["products"] == "elementwise"
+    chain._FOLD = spec.get("fold", "on") == "on"
     return jax
 
 
@@ -356,10 +359,18 @@ def _worker_rollouts(spec: dict) -> None:
 
 
 def _gain_cost(
-    model: str, dtype: str, B: int, steps: int, integrator: str, unroll: int, form: str = "auto"
+    model: str,
+    dtype: str,
+    B: int,
+    steps: int,
+    integrator: str,
+    unroll: int,
+    form: str = "auto",
+    constant: bool = False,
 ):
     """`(cost, gains, n_dof)`: the batch's mean squared tracking error as a function of the
-    PID's gains (`cost(gains, checkpoint=None)`), and the gains it starts from."""
+    PID's gains (`cost(gains, checkpoint=None)`), and the gains it starts from; with
+    `constant`, the plant compiled in (`constant_system=True`, as the tuner does)."""
     import jax.numpy as jnp
 
     from lagrax import control
@@ -376,6 +387,7 @@ def _gain_cost(
             integrator=integrator,
             unroll=unroll,
             checkpoint=checkpoint,
+            constant_system=constant,
         )
         return jnp.mean(traj.error**2)
 
@@ -409,6 +421,7 @@ def _worker_grads(spec: dict) -> None:
         spec["integrator"],
         spec["unroll"],
         spec["form"],
+        spec["plant"] == "constant",
     )
     from lagrax.dynamics import COMPILER_OPTIONS
 
@@ -417,6 +430,7 @@ def _worker_grads(spec: dict) -> None:
     }
     base = {k: spec[k] for k in ("model", "fusion", "dtype", "integrator", "steps", "B", "unroll")}
     base.update(engine="lagrax", device=str(jax.devices()[0]), params=3 * n_dof)
+    base.update(plant=spec["plant"])
     firsts = {}
     for name, fn in fns.items():
         start = time.perf_counter()
@@ -649,16 +663,16 @@ def _tables(records: list[dict], machine: dict, args) -> str:
         )
         lines.append("")
         lines.append(
-            "| model | B | fusion | unroll | what | params | run s | x rollout | "
+            "| model | B | fusion | unroll | plant | what | params | run s | x rollout | "
             "x rollout, paired median (quartiles) | rounds | compile s |"
         )
-        lines.append("|---|---:|---|---:|---|---:|---:|---:|---:|---:|---:|")
+        lines.append("|---|---:|---|---:|---|---|---:|---:|---:|---:|---:|---:|")
         for r in grads:
             if "error" in r:
                 what = f"error: {r['error'][:80]}"
                 lines.append(
                     f"| {r.get('model')} | {r.get('B')} | {r.get('fusion')} | "
-                    f"{r.get('unroll', 1)} | {what} |||||||"
+                    f"{r.get('unroll', 1)} | {r.get('plant', 'argument')} | {what} |||||||"
                 )
                 continue
             paired = "-"
@@ -667,7 +681,8 @@ def _tables(records: list[dict], machine: dict, args) -> str:
                 paired = f"{r['ratio_median']:.2f} ({lower:.2f}-{upper:.2f})"
             lines.append(
                 f"| {r['model']} | {r['B']} | {r['fusion']} | {r.get('unroll', 1)} "
-                f"| {r['mode']} | {r['params']} | {r['run_s']:.3g} | {r['ratio']:.2f} "
+                f"| {r.get('plant', 'argument')} | {r['mode']} | {r['params']} "
+                f"| {r['run_s']:.3g} | {r['ratio']:.2f} "
                 f"| {paired} | {r.get('rounds', 1)} | {r['compile_s']:.3g} |"
             )
     memory = [r for r in records if r.get("kind") == "memory"]
@@ -753,6 +768,12 @@ def main(argv=None) -> int:
     )
     p.add_argument("--no-grad", action="store_true")
     p.add_argument(
+        "--grad-plant",
+        default="argument",
+        help="comma list: the gradients' plant an argument of the program, or constant "
+        "(compiled in: constant_system=True, as the tuner does)",
+    )
+    p.add_argument(
         "--scalar-sweep",
         choices=("auto", "on", "off"),
         default="auto",
@@ -768,6 +789,13 @@ def main(argv=None) -> int:
         "--products",
         choices=("einsum", "elementwise"),
         help="the chain's small products (default: lagrax's, einsum on the CPU only)",
+    )
+    p.add_argument(
+        "--fold",
+        choices=("on", "off"),
+        default="on",
+        help="off: a plant compiled in keeps its scalar sweep's constants traced "
+        "(lagrax.dynamics.chain.fold not applied; default on, lagrax's choice)",
     )
     p.add_argument(
         "--payload",
@@ -790,6 +818,9 @@ def main(argv=None) -> int:
     args.models = [m for m in args.models.split(",") if m]
     args.form = {"auto": "auto", "on": "scalar", "off": "stacked"}[args.scalar_sweep]
     args.unroll = [int(u) for u in args.unroll.split(",") if u]
+    args.grad_plant = [x for x in args.grad_plant.split(",") if x]
+    if not set(args.grad_plant) <= {"argument", "constant"}:
+        p.error(f"--grad-plant takes argument and/or constant, got {','.join(args.grad_plant)!r}")
     if args.payload is not None:
         try:
             lo, hi = (float(x) for x in args.payload.split(":"))
@@ -817,6 +848,7 @@ def main(argv=None) -> int:
                 "chain._ELEMENTWISE_PRODUCTS",
                 None if args.products is None else args.products == "elementwise",
             ),
+            ("chain._FOLD", False if args.fold == "off" else None),
         )
         if value is not None
     ]
@@ -848,6 +880,7 @@ def main(argv=None) -> int:
         form=args.form,
         velocity_components=args.velocity_components,
         products=args.products,
+        fold=args.fold,
         payload=args.payload,
     )
     for model in args.models:
@@ -870,9 +903,9 @@ def main(argv=None) -> int:
     if not args.no_grad:
         for model in args.models:
             for fusion in fusions:
-                for unroll in args.unroll:
+                for unroll, plant in itertools.product(args.unroll, args.grad_plant):
                     spec = dict(common, model=model, B=args.grad_batch, unroll=unroll)
-                    spec["repeats"] = args.grad_rounds
+                    spec.update(repeats=args.grad_rounds, plant=plant)
                     run("grads", spec, fusion, timeout=6 * args.max_seconds + 1800)
     if not args.no_memory:
         for model in args.models:

@@ -1063,6 +1063,9 @@ class _Folded(NamedTuple):
     gravity: tuple | None
 
 
+# A benchmark hook (`bench_rollout.py --fold off`): False leaves every chain unfolded.
+_FOLD = True
+
 # the fields each folded constant is computed from
 _FOLDED_FROM = {
     "rotation": {"screw", "home"},
@@ -1089,7 +1092,7 @@ def fold(chain: Chain, *, batched: bool = False) -> Chain:
     2-core CPU, B = 2048): the lowered program 4,411 operations instead of 7,031 and compiled
     in 1.1 s instead of 2.2 s; the results equal to round-off (the folded constants' own
     products are taken in double precision)."""
-    if not _scalar_sweep(chain):
+    if not (_FOLD and _scalar_sweep(chain)):
         return chain
     with jax.ensure_compile_time_eval():
         values = {f: np.asarray(getattr(chain, f)) for f in _DATA_FIELDS}
