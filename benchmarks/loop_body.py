@@ -1,14 +1,16 @@
 """What one control cycle compiles to: the while loop of a batched PID rollout, per form.
 
-For each sweep form, product form and way of passing the plant (an argument of the program,
-or closed over and so compiled in, as `constant_system=True` does) it compiles
+For each sweep form, product form and way of passing the plant (an argument of the program;
+"closed" over in the caller's jit, so that XLA finds it constant once it inlines lagrax's
+functions; or "constant": `constant_system=True`, which also folds a scalar sweep's
+constants at trace time, `lagrax.dynamics.chain.fold`) it compiles
 bench_rollout's closed loop on this machine's backend and reports, for the loop's body after
 XLA's optimisation: its instructions, those inside its fusions, its fusions and library
 calls (on a GPU each is a kernel launched every cycle, and the GPU loop is bound by
 launches), and the instructions that do not depend on the loop's state (work XLA could have
-hoisted out of the loop and did not). A plant compiled in should give the same body in
-either product form with the scalar sweep (`joint_frames` says why); a difference means its
-constants were not folded. Nothing is timed.
+hoisted out of the loop and did not). A plant closed over or constant should give the same
+body in either product form with the scalar sweep (`joint_frames` says why); a difference
+means its constants were not folded. Nothing is timed.
 
     python benchmarks/loop_body.py                      # arm6, every combination
     python benchmarks/loop_body.py --models two_link,arm6 --forms scalar --plants constant
@@ -84,17 +86,21 @@ def loop_body(hlo: str) -> dict:
     }
 
 
-def _compiled_body(chain, pid, ref, q0s, steps: int, constant: bool) -> dict:
-    """`loop_body` of the jitted `batch_rollout` of bench_rollout's problem, the plant an
-    argument of the program or (`constant`) compiled into it."""
+PLANTS = ("argument", "closed", "constant")
+
+
+def _compiled_body(chain, pid, ref, q0s, steps: int, plant: str) -> dict:
+    """`loop_body` of the jitted `batch_rollout` of bench_rollout's problem, the plant passed
+    as `plant` says (`PLANTS`)."""
     import jax
 
     from lagrax import control
 
     def rollout(chain, pid, q0s):
-        return control.batch_rollout(chain, pid, ref, q0s, steps=steps).q
+        constant = plant == "constant"
+        return control.batch_rollout(chain, pid, ref, q0s, steps=steps, constant_system=constant).q
 
-    if constant:
+    if plant != "argument":
         lowered = jax.jit(functools.partial(rollout, chain)).lower(pid, q0s)
     else:
         lowered = jax.jit(rollout).lower(chain, pid, q0s)
@@ -106,10 +112,12 @@ def main(argv=None) -> int:
     p.add_argument("--models", default="arm6")
     p.add_argument("--forms", default="stacked,scalar", help="sweep forms")
     p.add_argument("--products", default="backend,einsum,elementwise")
-    p.add_argument("--plants", default="argument,constant")
+    p.add_argument("--plants", default=",".join(PLANTS), help="of " + ", ".join(PLANTS))
     p.add_argument("--batch", type=int, default=256)
     p.add_argument("--steps", type=int, default=10)
     args = p.parse_args(argv)
+    if unknown := set(args.plants.split(",")) - set(PLANTS):
+        p.error(f"--plants: unknown {', '.join(sorted(unknown))}; known: {', '.join(PLANTS)}")
     import jax
 
     from lagrax.dynamics import chain as chain_module
@@ -127,7 +135,7 @@ def main(argv=None) -> int:
                 chain_module._ELEMENTWISE_PRODUCTS = forms[products]
                 for plant in args.plants.split(","):
                     jax.clear_caches()  # the product form is read at trace time
-                    c = _compiled_body(chain, pid, ref, q0s, args.steps, plant == "constant")
+                    c = _compiled_body(chain, pid, ref, q0s, args.steps, plant)
                     kinds = ", ".join(f"{k} {n}" for k, n in c["invariant kinds"].items())
                     cells = [model, form, products, plant, c["instructions"]]
                     cells += [c["fused instructions"], c["fusions"], c["library calls"]]
