@@ -707,9 +707,8 @@ def batch_rollout(
             multiplies for the shipped 6-joint arm). A chain in scalar components has them
             folded before XLA sees them (`lagrax.dynamics.chain.fold`): its sweep emits no
             product with a known 0 or 1, which XLA keeps (the 6-joint arm in scalars: the
-            lowered rollout 4,411 operations instead of 7,031, and on a 2-core CPU, B =
-            16384, 2.9x faster and compiled in 1.5 s instead of 4.8; session 29). Measured
-            before that folding on the CPU (B = 1024, float32):
+            lowered rollout 4,411 operations instead of 7,039). Measured before that
+            folding on the CPU (B = 1024, float32):
             the 6-joint arm in scalars (`with_sweep_form(arm, "scalar")`) 1.3x faster and
             compiled in 6 s instead of 12; stacked, as fast as before, compiled in 6 s
             instead of 9.

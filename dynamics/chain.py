@@ -1088,10 +1088,13 @@ def fold(chain: Chain, *, batched: bool = False) -> Chain:
     tuner's nominal plant); the values must be concrete. With `batched`, the chain is a batch
     of plants (a leading axis on every leaf) and only the constants that depend on fields the
     batch shares are folded (a batch of payloads: the rotations and offsets). Measured (arm6
-    in scalars, rollouts with the plant compiled in, float32, 1,000 cycles; session 29,
-    2-core CPU, B = 2048): the lowered program 4,411 operations instead of 7,031 and compiled
-    in 1.1 s instead of 2.2 s; the results equal to round-off (the folded constants' own
-    products are taken in double precision)."""
+    in scalars, rollouts with the plant compiled in, float32, 1,000 cycles; session 29, 2-core
+    CPU, B = 2048): the lowered program 4,411 operations instead of 7,039, XLA's compile
+    1.5-1.6 s instead of 1.9-2.3 s (the trace 0.4 s longer: every link is traced inline), a
+    cycle 7,201 fused instructions instead of 16,867 (`benchmarks/loop_body.py`); the run
+    about as fast with lagrax's compiler options (`bench_rollout.py --fold off`) and 2-3x
+    faster under a plain `jax.jit` without them. The results are equal to round-off (the
+    folded constants' own products are taken in double precision)."""
     if not (_FOLD and _scalar_sweep(chain)):
         return chain
     with jax.ensure_compile_time_eval():
