@@ -1097,21 +1097,51 @@ def fold(chain: Chain, *, batched: bool = False) -> Chain:
     folded constants' own products are taken in double precision)."""
     if not (_FOLD and _scalar_sweep(chain)):
         return chain
-    with jax.ensure_compile_time_eval():
-        values = {f: np.asarray(getattr(chain, f)) for f in _DATA_FIELDS}
-        shared = {f for f, x in values.items() if not batched or bool(np.all(x == x[:1]))}
-        one = jax.tree_util.tree_map(lambda x: x[0], chain) if batched else chain
-        frames = joint_frames(one)
-    constants = {**frames._asdict(), "mass": one.mass, "gravity": one.gravity}
-    folded = _Folded(
-        **{
-            k: _tuples(np.asarray(constants[k], np.float64).tolist())
-            if _FOLDED_FROM[k] <= shared
-            else None
-            for k in _Folded._fields
-        }
-    )
-    return _with_folded(chain, folded)
+    return _with_folded(chain, _folded(_Values(chain, batched)))
+
+
+class _Values:
+    """A chain's parameters as host arrays, hashed and compared by value (shapes, dtypes and
+    bytes): the key of `_folded`'s cache."""
+
+    def __init__(self, chain: Chain, batched: bool):
+        self.chain, self.batched = chain, batched
+        self.arrays = {f: np.asarray(getattr(chain, f)) for f in _DATA_FIELDS}
+        self._key = (chain.joint_types, batched) + tuple(
+            (x.dtype.str, x.shape, x.tobytes()) for x in self.arrays.values()
+        )
+
+    def __hash__(self):
+        return hash(self._key)
+
+    def __eq__(self, other):
+        return isinstance(other, _Values) and self._key == other._key
+
+
+@functools.lru_cache(maxsize=64)
+def _folded(values: _Values) -> _Folded:
+    """`fold`'s constants, computed once per distinct plant: every `batch_rollout(...,
+    constant_system=True)` call folds its plant, and the frames' few dozen small operations
+    cost a GPU 0.14 s a call when run there (arm6, H200, session 29: 93.7M steps/s at B =
+    16384 returning the whole trajectory, against 479M unfolded), so they run once, on the
+    host's CPU."""
+    arrays = values.arrays
+    if values.batched:
+        shared = {f for f, x in arrays.items() if bool(np.all(x == x[:1]))}
+        arrays = {f: x[0] for f, x in arrays.items()}
+    else:
+        shared = set(arrays)
+    with jax.ensure_compile_time_eval(), jax.default_device(jax.devices("cpu")[0]):
+        one = dataclasses.replace(values.chain, **arrays)
+        constants = {**joint_frames(one)._asdict(), "mass": one.mass, "gravity": one.gravity}
+        return _Folded(
+            **{
+                k: _tuples(np.asarray(constants[k], np.float64).tolist())
+                if _FOLDED_FROM[k] <= shared
+                else None
+                for k in _Folded._fields
+            }
+        )
 
 
 def replace(chain: Chain, **changes) -> Chain:

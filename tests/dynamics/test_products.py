@@ -336,6 +336,13 @@ def test_fold_keeps_only_what_a_batch_shares_and_never_outlives_its_values():
     assert folded.com is folded.inertia is folded.mass is None
 
     whole = chain_module.fold(arm)
+    # computed once per plant (every constant_system call folds; on a GPU the frames' small
+    # eager operations cost 0.14 s a call): an equal plant, even another object, is a hit
+    hits = chain_module._folded.cache_info().hits
+    again = chain_module.fold(with_sweep_form(load_model("arm6"), "scalar"))
+    assert again.folded is whole.folded
+    assert chain_module._folded.cache_info().hits == hits + 1
+    assert chain_module.fold(with_payload(arm, 0.1)).folded != whole.folded
     assert jax.jit(lambda c: c)(whole).folded == whole.folded  # static: survives a jit
     assert jax.tree_util.tree_structure(whole) != jax.tree_util.tree_structure(arm)
     heavier = with_payload(whole, 0.5).folded  # new masses: those parts are dropped
