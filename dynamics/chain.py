@@ -93,7 +93,7 @@ class Chain:
         folded: the scalar sweep's constants as Python floats (static), or None (the
             default): set by `fold` for a chain compiled into a program, and dropped by
             `dataclasses.replace` and every builder, so that it never outlives the values it
-            was folded from.
+            was folded from (`chain.replace` keeps the parts a change does not touch).
     """
 
     screw: jax.Array
@@ -1120,11 +1120,12 @@ class _Values:
 
 @functools.lru_cache(maxsize=64)
 def _folded(values: _Values) -> _Folded:
-    """`fold`'s constants, computed once per distinct plant: every `batch_rollout(...,
-    constant_system=True)` call folds its plant, and the frames' few dozen small operations
-    cost a GPU 0.14 s a call when run there (arm6, H200, session 29: 93.7M steps/s at B =
-    16384 returning the whole trajectory, against 479M unfolded), so they run once, on the
-    host's CPU."""
+    """`fold`'s constants, computed once per distinct plant, on the host's CPU: every
+    `batch_rollout(..., constant_system=True)` call folds its plant, and uncached the frames'
+    few dozen small eager operations cost 5.3 ms a call on the 2-core CPU (arm6 at B = 1
+    returning the whole trajectory: 57.4k steps/s uncached, 147k cached) and about 0.14 s on
+    an H200, where they ran on the GPU (arm6 at B = 16384: 93.7M steps/s against 479M
+    unfolded; session 29)."""
     arrays = values.arrays
     if values.batched:
         shared = {f for f, x in arrays.items() if bool(np.all(x == x[:1]))}
