@@ -1091,10 +1091,12 @@ def fold(chain: Chain, *, batched: bool = False) -> Chain:
     in scalars, rollouts with the plant compiled in, float32, 1,000 cycles; session 29, 2-core
     CPU, B = 2048): the lowered program 4,411 operations instead of 7,039, XLA's compile
     1.5-1.6 s instead of 1.9-2.3 s (the trace 0.4 s longer: every link is traced inline), a
-    cycle 7,201 fused instructions instead of 16,867 (`benchmarks/loop_body.py`); the run
-    about as fast with lagrax's compiler options (`bench_rollout.py --fold off`) and 2-3x
-    faster under a plain `jax.jit` without them. The results are equal to round-off (the
-    folded constants' own products are taken in double precision)."""
+    cycle 7,201 fused instructions instead of 16,873 closed over (`benchmarks/loop_body.py`);
+    the run about as fast with lagrax's compiler options (`bench_rollout.py --fold off`) and
+    2-3x faster under a plain `jax.jit` without them. On an H200 (B = 16384): compiled in
+    6.6-8.1 s instead of 29.6 s, but run 13% slower (`benchmarks/RESULTS-rollout.md`). The
+    results are equal to round-off (the folded constants' own products are taken in double
+    precision)."""
     if not (_FOLD and _scalar_sweep(chain)):
         return chain
     return _with_folded(chain, _folded(_Values(chain, batched)))
