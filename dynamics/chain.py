@@ -1099,48 +1099,49 @@ def fold(chain: Chain, *, batched: bool = False) -> Chain:
     precision)."""
     if not (_FOLD and _scalar_sweep(chain)):
         return chain
-    return _with_folded(chain, _folded(_Values(chain, batched)))
+    arrays = {f: np.asarray(getattr(chain, f)) for f in _DATA_FIELDS}
+    shared = set(arrays)
+    if batched:  # one plant of the batch, and the fields the batch shares
+        shared = {f for f, x in arrays.items() if bool(np.all(x == x[:1]))}
+        arrays = {f: x[0] for f, x in arrays.items()}
+    return _with_folded(chain, _folded(_Plant(dataclasses.replace(chain, **arrays), shared)))
 
 
-class _Values:
-    """A chain's parameters as host arrays, hashed and compared by value (shapes, dtypes and
-    bytes): the key of `_folded`'s cache."""
+class _Plant:
+    """One plant (host arrays) and the fields to fold from, hashed and compared by those
+    fields' values (shapes, dtypes and bytes): the key of `_folded`'s cache, small even for a
+    batch of plants."""
 
-    def __init__(self, chain: Chain, batched: bool):
-        self.chain, self.batched = chain, batched
-        self.arrays = {f: np.asarray(getattr(chain, f)) for f in _DATA_FIELDS}
-        self._key = (chain.joint_types, batched) + tuple(
-            (x.dtype.str, x.shape, x.tobytes()) for x in self.arrays.values()
+    def __init__(self, chain: Chain, shared: set[str]):
+        self.chain, self.shared = chain, frozenset(shared)
+        self._key = (chain.joint_types, self.shared) + tuple(
+            (f, x.dtype.str, x.shape, x.tobytes())
+            for f in sorted(self.shared)
+            for x in [np.asarray(getattr(chain, f))]
         )
 
     def __hash__(self):
         return hash(self._key)
 
     def __eq__(self, other):
-        return isinstance(other, _Values) and self._key == other._key
+        return isinstance(other, _Plant) and self._key == other._key
 
 
 @functools.lru_cache(maxsize=64)
-def _folded(values: _Values) -> _Folded:
+def _folded(plant: _Plant) -> _Folded:
     """`fold`'s constants, computed once per distinct plant, on the host's CPU: every
     `batch_rollout(..., constant_system=True)` call folds its plant, and uncached the frames'
     few dozen small eager operations cost 5.3 ms a call on the 2-core CPU (arm6 at B = 1
     returning the whole trajectory: 57.4k steps/s uncached, 147k cached) and about 0.14 s on
     an H200, where they ran on the GPU (arm6 at B = 16384: 93.7M steps/s against 479M
     unfolded; session 29)."""
-    arrays = values.arrays
-    if values.batched:
-        shared = {f for f, x in arrays.items() if bool(np.all(x == x[:1]))}
-        arrays = {f: x[0] for f, x in arrays.items()}
-    else:
-        shared = set(arrays)
     with jax.ensure_compile_time_eval(), jax.default_device(jax.devices("cpu")[0]):
-        one = dataclasses.replace(values.chain, **arrays)
+        one = plant.chain
         constants = {**joint_frames(one)._asdict(), "mass": one.mass, "gravity": one.gravity}
         return _Folded(
             **{
                 k: _tuples(np.asarray(constants[k], np.float64).tolist())
-                if _FOLDED_FROM[k] <= shared
+                if _FOLDED_FROM[k] <= plant.shared
                 else None
                 for k in _Folded._fields
             }

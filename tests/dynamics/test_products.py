@@ -343,6 +343,12 @@ def test_fold_keeps_only_what_a_batch_shares_and_never_outlives_its_values():
     assert again.folded is whole.folded
     assert chain_module._folded.cache_info().hits == hits + 1
     assert chain_module.fold(with_payload(arm, 0.1)).folded != whole.folded
+    # a batch's key is what it shares (one plant's values), not the whole batch: new
+    # payloads are a hit
+    heavier_batch = jax.vmap(with_payload, (None, 0))(arm, jnp.array([1.0, 1.5, 3.0]))
+    hits = chain_module._folded.cache_info().hits
+    assert chain_module.fold(heavier_batch, batched=True).folded is folded
+    assert chain_module._folded.cache_info().hits == hits + 1
     assert jax.jit(lambda c: c)(whole).folded == whole.folded  # static: survives a jit
     assert jax.tree_util.tree_structure(whole) != jax.tree_util.tree_structure(arm)
     heavier = with_payload(whole, 0.5).folded  # new masses: those parts are dropped
