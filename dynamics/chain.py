@@ -1135,7 +1135,7 @@ def _folded(plant: _Plant) -> _Folded:
     returning the whole trajectory: 57.4k steps/s uncached, 147k cached) and about 0.14 s on
     an H200, where they ran on the GPU (arm6 at B = 16384: 93.7M steps/s against 479M
     unfolded; session 29)."""
-    with jax.ensure_compile_time_eval(), jax.default_device(jax.devices("cpu")[0]):
+    with jax.ensure_compile_time_eval(), jax.default_device(_host_device()):
         one = plant.chain
         constants = {**joint_frames(one)._asdict(), "mass": one.mass, "gravity": one.gravity}
         return _Folded(
@@ -1146,6 +1146,15 @@ def _folded(plant: _Plant) -> _Folded:
                 for k in _Folded._fields
             }
         )
+
+
+def _host_device():
+    """The host's CPU device, or None (the default device) where JAX runs without its CPU
+    backend (`JAX_PLATFORMS=cuda`)."""
+    try:
+        return jax.devices("cpu")[0]
+    except RuntimeError:
+        return None
 
 
 def replace(chain: Chain, **changes) -> Chain:

@@ -365,3 +365,22 @@ def test_fold_keeps_only_what_a_batch_shares_and_never_outlives_its_values():
 
     with pytest.raises(jax.errors.TracerArrayConversionError):
         jax.jit(chain_module.fold)(arm)
+
+
+def test_fold_runs_without_a_cpu_backend(monkeypatch):
+    # JAX_PLATFORMS=cuda leaves no CPU device: the constants are then computed on the default
+    devices = jax.devices
+
+    def no_cpu(backend=None):
+        if backend == "cpu":
+            raise RuntimeError("Unknown backend cpu")
+        return devices(backend)
+
+    monkeypatch.setattr(jax, "devices", no_cpu)
+    assert chain_module._host_device() is None
+    arm = random_chain(3, seed=9)
+    chain_module._folded.cache_clear()
+    folded = chain_module.fold(arm).folded
+    np.testing.assert_array_equal(
+        np.asarray(folded.rotation), np.asarray(chain_module.joint_frames(arm).rotation)
+    )
