@@ -312,6 +312,14 @@ def test_a_folded_chain_has_the_same_dynamics_in_fewer_operations():
     for a, b in zip(dynamics(arm, q, qd, tau), dynamics(folded, q, qd, tau), strict=True):
         _close(a, b, 1e-12)
 
+    # a chain of general frames and prismatic joints (few known zeros): the same dynamics too
+    general = random_chain(3, seed=8, prismatic_fraction=0.5)  # scalar: 3 joints
+    assert chain_module.PRISMATIC in general.joint_types
+    x = q[:, :3], qd[:, :3], tau[:, :3]
+    pairs = zip(dynamics(general, *x), dynamics(chain_module.fold(general), *x), strict=True)
+    for a, b in pairs:
+        _close(a, b, 1e-12)
+
     sweeps = [jax.make_jaxpr(chain_module.sweep(c))(q[0], qd[0]).jaxpr for c in (arm, folded)]
     assert _known_factors(sweeps[1]) == 0  # no product with a known 0 or 1 is emitted
     assert len(_equations(sweeps[1])) < 0.6 * len(_equations(sweeps[0]))  # 416 against 854
