@@ -622,10 +622,11 @@ class _Constant:
     shared constants folded at trace time as well (`lagrax.dynamics.chain.fold`)."""
 
     def __init__(self, tree, batched: bool = False):
+        host = jax.tree_util.tree_map(np.asarray, tree)  # TracerArrayConversionError if traced
         if isinstance(tree, Chain):
-            tree = fold(tree, batched=batched)  # TracerArrayConversionError if traced
+            tree = fold(tree, batched=batched, host=host)
         leaves, treedef = jax.tree_util.tree_flatten(tree)
-        arrays = [np.asarray(x) for x in leaves]  # TracerArrayConversionError if traced
+        arrays = jax.tree_util.tree_leaves(host)
         same = tuple(not batched or bool(np.all(x == x[:1])) for x in arrays)
         values = tuple(
             (jnp.asarray(a[0]) if batched else x)

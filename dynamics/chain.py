@@ -1077,7 +1077,7 @@ _FOLDED_FROM = {
 }
 
 
-def fold(chain: Chain, *, batched: bool = False) -> Chain:
+def fold(chain: Chain, *, batched: bool = False, host: Chain | None = None) -> Chain:
     """The chain with its scalar sweep's constants folded at trace time: `joint_frames`,
     masses and gravity as Python floats (`Chain.folded`), so that the sweep emits no operation
     for a product with an entry that is 0 or 1 (most of a real arm's: axes along the frames',
@@ -1096,10 +1096,13 @@ def fold(chain: Chain, *, batched: bool = False) -> Chain:
     2-3x faster under a plain `jax.jit` without them. On an H200 (B = 16384): compiled in
     6.6-8.1 s instead of 29.6 s, but run 13% slower (`benchmarks/RESULTS-rollout.md`). The
     results are equal to round-off (the folded constants' own products are taken in double
-    precision)."""
+    precision). `host`: the chain's values as host arrays, where the caller has them already
+    (`jax.tree_util.tree_map(np.asarray, chain)`), so they are not copied from the device
+    again."""
     if not (_FOLD and _scalar_sweep(chain)):
         return chain
-    arrays = {f: np.asarray(getattr(chain, f)) for f in _DATA_FIELDS}
+    host = jax.tree_util.tree_map(np.asarray, chain) if host is None else host
+    arrays = {f: getattr(host, f) for f in _DATA_FIELDS}
     shared = set(arrays)
     if batched:  # one plant of the batch, and the fields the batch shares
         shared = {f for f, x in arrays.items() if bool(np.all(x == x[:1]))}
