@@ -89,6 +89,7 @@ from lagrax._xla_flags import FUSION_OFF, fusion_flag_supported
 HERE = Path(__file__).resolve().parent
 MODELS = ("two_link", "arm6")
 ENGINES = ("lagrax", "lagrax-L", "lagrax-q", "lagrax-c", "lagrax-qc", "mjx")
+GRAD_PLANTS = ("argument", "constant")
 DT = 1e-3
 
 
@@ -819,8 +820,6 @@ def main(argv=None) -> int:
     args.form = {"auto": "auto", "on": "scalar", "off": "stacked"}[args.scalar_sweep]
     args.unroll = [int(u) for u in args.unroll.split(",") if u]
     args.grad_plant = [x for x in args.grad_plant.split(",") if x]
-    if not set(args.grad_plant) <= {"argument", "constant"}:
-        p.error(f"--grad-plant takes argument and/or constant, got {','.join(args.grad_plant)!r}")
     if args.payload is not None:
         try:
             lo, hi = (float(x) for x in args.payload.split(":"))
@@ -830,7 +829,11 @@ def main(argv=None) -> int:
             p.error(f"--payload needs 0 <= LO <= HI, got {args.payload!r}")
         args.payload = [lo, hi]
     engines = [e for e in args.engines.split(",") if e]
-    for name, given, known in (("--models", args.models, MODELS), ("--engines", engines, ENGINES)):
+    for name, given, known in (
+        ("--models", args.models, MODELS),
+        ("--engines", engines, ENGINES),
+        ("--grad-plant", args.grad_plant, GRAD_PLANTS),
+    ):
         unknown = [x for x in given if x not in known]
         if unknown:
             p.error(f"{name}: unknown {', '.join(map(repr, unknown))}; known: {', '.join(known)}")
