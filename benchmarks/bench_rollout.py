@@ -116,7 +116,8 @@ def _setup(spec: dict):
         lagrangian._VELOCITY_COMPONENTS_MAX_DOF = spec["velocity_components"]
     if spec.get("products") is not None:
         chain._ELEMENTWISE_PRODUCTS = spec["products"] == "elementwise"
-    chain._FOLD = spec.get("fold", "on") == "on"
+    chain._FOLD = spec.get("fold", "on") != "off"
+    chain._FOLD_UNITS = spec.get("fold", "on") == "on"
     return jax
 
 
@@ -793,10 +794,11 @@ def main(argv=None) -> int:
     )
     p.add_argument(
         "--fold",
-        choices=("on", "off"),
+        choices=("on", "zeros", "off"),
         default="on",
         help="off: a plant compiled in keeps its scalar sweep's constants traced "
-        "(lagrax.dynamics.chain.fold not applied; default on, lagrax's choice)",
+        "(lagrax.dynamics.chain.fold not applied); zeros: only its zeros are folded, a "
+        "factor of +-1 is multiplied (default on, lagrax's choice)",
     )
     p.add_argument(
         "--payload",
@@ -852,6 +854,7 @@ def main(argv=None) -> int:
                 None if args.products is None else args.products == "elementwise",
             ),
             ("chain._FOLD", False if args.fold == "off" else None),
+            ("chain._FOLD_UNITS", False if args.fold == "zeros" else None),
         )
         if value is not None
     ]

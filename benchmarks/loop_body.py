@@ -10,10 +10,12 @@ calls (on a GPU each is a kernel launched every cycle, and the GPU loop is bound
 launches), and the instructions that do not depend on the loop's state (work XLA could have
 hoisted out of the loop and did not). A plant closed over or constant should give the same
 body in either product form with the scalar sweep (`joint_frames` says why); a difference
-means its constants were not folded. Nothing is timed.
+means its constants were not folded. `--folds` compiles the constant plant with the folding
+on, with zeros folded alone, or off (bench_rollout's `--fold`). Nothing is timed.
 
     python benchmarks/loop_body.py                      # arm6, every combination
     python benchmarks/loop_body.py --models two_link,arm6 --forms scalar --plants constant
+    python benchmarks/loop_body.py --forms scalar --products backend --folds on,zeros,off
 """
 
 import argparse
@@ -87,6 +89,7 @@ def loop_body(hlo: str) -> dict:
 
 
 PLANTS = ("argument", "closed", "constant")
+FOLDS = ("on", "zeros", "off")
 
 
 def _compiled_body(chain, pid, ref, q0s, steps: int, plant: str) -> dict:
@@ -113,11 +116,17 @@ def main(argv=None) -> int:
     p.add_argument("--forms", default="stacked,scalar", help="sweep forms")
     p.add_argument("--products", default="backend,einsum,elementwise")
     p.add_argument("--plants", default=",".join(PLANTS), help="of " + ", ".join(PLANTS))
+    p.add_argument(
+        "--folds",
+        default="on",
+        help="for the constant plant, comma list of on, zeros, off (bench_rollout's --fold)",
+    )
     p.add_argument("--batch", type=int, default=256)
     p.add_argument("--steps", type=int, default=10)
     args = p.parse_args(argv)
-    if unknown := set(args.plants.split(",")) - set(PLANTS):
-        p.error(f"--plants: unknown {', '.join(sorted(unknown))}; known: {', '.join(PLANTS)}")
+    for name, given, known in (("--plants", args.plants, PLANTS), ("--folds", args.folds, FOLDS)):
+        if unknown := set(given.split(",")) - set(known):
+            p.error(f"{name}: unknown {', '.join(sorted(unknown))}; known: {', '.join(known)}")
     import jax
 
     from lagrax.dynamics import chain as chain_module
@@ -133,11 +142,18 @@ def main(argv=None) -> int:
             chain, pid, ref, q0s = br._problem(model, "float32", args.batch, form)
             for products in args.products.split(","):
                 chain_module._ELEMENTWISE_PRODUCTS = forms[products]
-                for plant in args.plants.split(","):
-                    jax.clear_caches()  # the product form is read at trace time
+                runs = [
+                    (plant, fold)
+                    for plant in args.plants.split(",")
+                    for fold in (args.folds.split(",") if plant == "constant" else ["on"])
+                ]
+                for plant, fold in runs:
+                    chain_module._FOLD, chain_module._FOLD_UNITS = fold != "off", fold == "on"
+                    jax.clear_caches()  # the product form and the folding are read at trace time
                     c = _compiled_body(chain, pid, ref, q0s, args.steps, plant)
                     kinds = ", ".join(f"{k} {n}" for k, n in c["invariant kinds"].items())
-                    cells = [model, form, products, plant, c["instructions"]]
+                    label = plant if plant != "constant" else f"constant, fold {fold}"
+                    cells = [model, form, products, label, c["instructions"]]
                     cells += [c["fused instructions"], c["fusions"], c["library calls"]]
                     cells += [f"{c['invariant']}" + (f" ({kinds})" if kinds else "")]
                     print("| " + " | ".join(str(x) for x in cells) + " |", flush=True)

@@ -845,7 +845,7 @@ def _prod(a, b):
     the base at rest, or a constant of a `fold`ed chain) but the negation of -1."""
     if _is_zero(a) or _is_zero(b):
         return 0.0
-    for x, y in ((a, b), (b, a)):
+    for x, y in ((a, b), (b, a)) if _FOLD_UNITS else ():
         if type(x) is float and abs(x) == 1.0:
             return y if x > 0.0 else -y
     return a * b
@@ -919,10 +919,22 @@ class _Scalars:
     @staticmethod
     def cos_sin(q):
         """cos and sin of each joint position; q is an (n,) array or a tuple of n scalars (the
-        form of `lagrangian._positions`)."""
-        once = jax.default_backend() == "cpu" or len(q) > 3
-        pairs = [_cos_sin(q[i], once) for i in range(len(q))]
-        return [c for c, _ in pairs], [s for _, s in pairs]
+        form of `lagrangian._positions`).
+
+        Where they are stored off the CPU (`_computed_once`), they are stored together, as two
+        (n,) arrays behind one barrier. With a barrier per joint, XLA's GPU fusion put the
+        pairs into a varying number of kernels: arm6 folded (`fold`) ran 12 kernels a cycle,
+        5 of them for the pairs, and 8 stored together (`benchmarks/loop_body.py`); on one
+        H200 (B = 16384, rollouts returning q, session 30) 663M steps/s against 518M, with
+        the same compile time. The CPU keeps one product per joint: there the stacked
+        product ran 1.5-2.5x slower (2-core CPU, arm6, B = 1024 and 16384)."""
+        cpu = jax.default_backend() == "cpu"
+        once = cpu or len(q) > 3
+        if cpu or not once:
+            pairs = [_cos_sin(q[i], once) for i in range(len(q))]
+            return [c for c, _ in pairs], [s for _, s in pairs]
+        c, s = _cos_sin(jnp.stack(q) if isinstance(q, tuple) else q, once)
+        return [c[i] for i in range(len(q))], [s[i] for i in range(len(q))]
 
     @staticmethod
     def zero():
@@ -1063,8 +1075,10 @@ class _Folded(NamedTuple):
     gravity: tuple | None
 
 
-# A benchmark hook (`bench_rollout.py --fold off`): False leaves every chain unfolded.
+# Benchmark hooks (`bench_rollout.py --fold off|zeros`): `_FOLD` False leaves every chain
+# unfolded; `_FOLD_UNITS` False folds the zeros alone (`_prod` multiplies by a known +-1).
 _FOLD = True
+_FOLD_UNITS = True
 
 # the fields each folded constant is computed from
 _FOLDED_FROM = {
@@ -1094,7 +1108,9 @@ def fold(chain: Chain, *, batched: bool = False, host: Chain | None = None) -> C
     cycle 7,201 fused instructions instead of 16,873 closed over (`benchmarks/loop_body.py`);
     the run about as fast with lagrax's compiler options (`bench_rollout.py --fold off`) and
     2-3x faster under a plain `jax.jit` without them. On an H200 (B = 16384): compiled in
-    6.6-8.1 s instead of 29.6 s, but run 13% slower (`benchmarks/RESULTS-rollout.md`). The
+    7.0-7.3 s (XLA) instead of 22 s, and run 1.55x faster (663M steps/s against 428M, with
+    the joints' cosines and sines stored together, `_Scalars.cos_sin`; session 30,
+    `benchmarks/RESULTS-rollout.md`). The
     results are equal to round-off (the folded constants' own products are taken in double
     precision). `host`: the chain's values as host arrays, where the caller has them already
     (`jax.tree_util.tree_map(np.asarray, chain)`), so they are not copied from the device

@@ -10,6 +10,7 @@ import re
 from collections import Counter
 
 import jax
+import jax.extend
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -212,6 +213,33 @@ def test_the_sweeps_cos_sin_and_its_derivatives_equal_jnp(monkeypatch, once, bac
             np.testing.assert_allclose(jax.vmap(d_ours)(q), jax.vmap(d_ref)(q), rtol=0, atol=1e-15)
         _, tangent = jax.jvp(jax.vmap(ours(k)), (q,), (2.0 * q,))
         np.testing.assert_allclose(tangent, jax.vmap(jax.grad(ref))(q) * 2.0 * q, atol=1e-15)
+
+
+def _eqns(jaxpr):
+    """Every equation of a jaxpr, with those of the jaxprs its equations call."""
+    for e in jaxpr.eqns:
+        yield e
+        for sub in jax.extend.core.jaxprs_in_params(e.params):
+            yield from _eqns(sub)
+
+
+@pytest.mark.parametrize("n", [4, 6])
+def test_off_the_cpu_one_barrier_stores_every_joints_cos_and_sin(monkeypatch, n):
+    # one `lax.optimization_barrier` of two (n,) arrays, not one pair per joint: per joint, an
+    # H200 ran arm6's folded rollout in 12 kernels a cycle (XLA put the pairs into 5) instead
+    # of 8. The dynamics are those of the CPU's path.
+    system = with_sweep_form(random_chain(n, seed=n, prismatic_fraction=0.3), "scalar")
+    q, qd, tau = (jnp.linspace(-1.0, 1.0, n) * k for k in (1.0, -0.7, 2.0))
+    on_cpu = jax.jit(lagrangian.forward_dynamics.__wrapped__)(system, q, qd, tau)
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    jax.clear_caches()
+    L = chain_module.sweep(system)
+    barriers = [
+        e for e in _eqns(jax.make_jaxpr(L)(q, qd)) if e.primitive.name == "optimization_barrier"
+    ]
+    assert [[v.aval.shape for v in e.outvars] for e in barriers] == [[(n,), (n,)]]
+    off_cpu = jax.jit(lagrangian.forward_dynamics.__wrapped__)(system, q, qd, tau)
+    np.testing.assert_allclose(off_cpu, on_cpu, rtol=0, atol=1e-12)
 
 
 def test_a_batched_scalar_sweep_computes_each_sine_and_cosine_once():
