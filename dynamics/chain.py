@@ -1107,14 +1107,13 @@ def fold(chain: Chain, *, batched: bool = False, host: Chain | None = None) -> C
     1.5-1.6 s instead of 1.9-2.3 s (the trace 0.4 s longer: every link is traced inline), a
     cycle 7,201 fused instructions instead of 16,873 closed over (`benchmarks/loop_body.py`);
     the run about as fast with lagrax's compiler options (`bench_rollout.py --fold off`) and
-    2-3x faster under a plain `jax.jit` without them. On an H200 (B = 16384): compiled in
-    7.0-7.3 s (XLA) instead of 22 s, and run 1.55x faster (663M steps/s against 428M, with
-    the joints' cosines and sines stored together, `_Scalars.cos_sin`; session 30,
-    `benchmarks/RESULTS-rollout.md`). The
-    results are equal to round-off (the folded constants' own products are taken in double
-    precision). `host`: the chain's values as host arrays, where the caller has them already
-    (`jax.tree_util.tree_map(np.asarray, chain)`), so they are not copied from the device
-    again."""
+    2-3x faster under a plain `jax.jit` without them. On an H200 (B = 16384, session 30,
+    `benchmarks/RESULTS-rollout.md`, with the joints' cosines and sines stored together:
+    `_Scalars.cos_sin`): 656M steps/s against 427M unfolded in one run, XLA's compile 7.0-7.3
+    s against 21.9 s. The results are equal to round-off (the folded constants' own products
+    are taken in double precision). `host`: the chain's values as host arrays, where the
+    caller has them already (`jax.tree_util.tree_map(np.asarray, chain)`), so they are not
+    copied from the device again."""
     if not (_FOLD and _scalar_sweep(chain)):
         return chain
     host = jax.tree_util.tree_map(np.asarray, chain) if host is None else host

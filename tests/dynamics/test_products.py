@@ -239,6 +239,8 @@ def test_off_the_cpu_one_barrier_stores_every_joints_cos_and_sin(monkeypatch, n)
     ]
     assert [[v.aval.shape for v in e.outvars] for e in barriers] == [[(n,), (n,)]]
     off_cpu = jax.jit(lagrangian.forward_dynamics.__wrapped__)(system, q, qd, tau)
+    monkeypatch.undo()
+    jax.clear_caches()  # no later test reuses a program traced for the other backend
     np.testing.assert_allclose(off_cpu, on_cpu, rtol=0, atol=1e-12)
 
 
