@@ -929,12 +929,11 @@ class _Scalars:
         the same compile time. The CPU keeps one product per joint: there the stacked
         product ran 1.5-2.5x slower (2-core CPU, arm6, B = 1024 and 16384)."""
         cpu = jax.default_backend() == "cpu"
-        once = cpu or len(q) > 3
-        if cpu or not once:
-            pairs = [_cos_sin(q[i], once) for i in range(len(q))]
-            return [c for c, _ in pairs], [s for _, s in pairs]
-        c, s = _cos_sin(jnp.stack(q) if isinstance(q, tuple) else q, once)
-        return [c[i] for i in range(len(q))], [s[i] for i in range(len(q))]
+        if not cpu and len(q) > 3:  # stored together
+            c, s = _cos_sin(jnp.stack(q) if isinstance(q, tuple) else q, True)
+            return [c[i] for i in range(len(q))], [s[i] for i in range(len(q))]
+        pairs = [_cos_sin(q[i], cpu) for i in range(len(q))]  # stored on the CPU only
+        return [c for c, _ in pairs], [s for _, s in pairs]
 
     @staticmethod
     def zero():
