@@ -215,14 +215,6 @@ def test_the_sweeps_cos_sin_and_its_derivatives_equal_jnp(monkeypatch, once, bac
         np.testing.assert_allclose(tangent, jax.vmap(jax.grad(ref))(q) * 2.0 * q, atol=1e-15)
 
 
-def _eqns(jaxpr):
-    """Every equation of a jaxpr, with those of the jaxprs its equations call."""
-    for e in jaxpr.eqns:
-        yield e
-        for sub in jax.extend.core.jaxprs_in_params(e.params):
-            yield from _eqns(sub)
-
-
 @pytest.mark.parametrize("n", [4, 6])
 def test_off_the_cpu_one_barrier_stores_every_joints_cos_and_sin(monkeypatch, n):
     # one `lax.optimization_barrier` of two (n,) arrays, not one pair per joint: per joint, an
@@ -234,9 +226,8 @@ def test_off_the_cpu_one_barrier_stores_every_joints_cos_and_sin(monkeypatch, n)
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
     jax.clear_caches()
     L = chain_module.sweep(system)
-    barriers = [
-        e for e in _eqns(jax.make_jaxpr(L)(q, qd)) if e.primitive.name == "optimization_barrier"
-    ]
+    equations = _equations(jax.make_jaxpr(L)(q, qd))
+    barriers = [e for e in equations if e.primitive.name == "optimization_barrier"]
     assert [[v.aval.shape for v in e.outvars] for e in barriers] == [[(n,), (n,)]]
     off_cpu = jax.jit(lagrangian.forward_dynamics.__wrapped__)(system, q, qd, tau)
     monkeypatch.undo()
