@@ -116,9 +116,15 @@ def _setup(spec: dict):
         lagrangian._VELOCITY_COMPONENTS_MAX_DOF = spec["velocity_components"]
     if spec.get("products") is not None:
         chain._ELEMENTWISE_PRODUCTS = spec["products"] == "elementwise"
-    chain._FOLD = spec.get("fold", "on") != "off"
-    chain._FOLD_UNITS = spec.get("fold", "on") == "on"
+    set_fold(spec.get("fold", "on"))
     return jax
+
+
+def set_fold(fold: str) -> None:
+    """Set lagrax's folding hooks for `--fold` on, zeros or off (read at trace time)."""
+    from lagrax.dynamics import chain
+
+    chain._FOLD, chain._FOLD_UNITS = fold != "off", fold == "on"
 
 
 def _hand_two_link(jnp):

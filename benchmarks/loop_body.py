@@ -148,7 +148,7 @@ def main(argv=None) -> int:
                     for fold in (args.folds.split(",") if plant == "constant" else ["on"])
                 ]
                 for plant, fold in runs:
-                    chain_module._FOLD, chain_module._FOLD_UNITS = fold != "off", fold == "on"
+                    br.set_fold(fold)
                     jax.clear_caches()  # the product form and the folding are read at trace time
                     c = _compiled_body(chain, pid, ref, q0s, args.steps, plant)
                     kinds = ", ".join(f"{k} {n}" for k, n in c["invariant kinds"].items())
